@@ -110,23 +110,58 @@ def solve_axis_depth(
     z1 = float(origin_m[2]) + range_m + 2.0 * radius_m + 0.5
     grid = np.linspace(z0, z1, n_grid)
     f = predicted_range_m(grid, plane, origin_m, rays, radius_m) - range_m
-    finite = np.isfinite(f)
-    roots: list[float] = []
-    for i in range(n_grid - 1):
-        if not (finite[i] and finite[i + 1]) or np.sign(f[i]) == np.sign(f[i + 1]):
-            continue
-        lo, hi, flo = grid[i], grid[i + 1], f[i]
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            fm = float(predicted_range_m(np.array([mid]), plane, origin_m, rays, radius_m)[0])
-            fm -= range_m
-            if np.sign(fm) == np.sign(flo):
-                lo, flo = mid, fm
-            else:
-                hi = mid
-        roots.append(0.5 * (lo + hi))
+    roots = [
+        _refine_root(float(grid[i]), float(grid[i + 1]), float(f[i]), range_m, plane,
+                     origin_m, rays, radius_m)
+        for i in _sign_changes(f)
+    ]
     if not roots:
         raise DegenerateGeometryError(f"no pipe depth explains an echo range of {range_m:.3f} m")
     if prior_z_m is not None:
         return min(roots, key=lambda z: abs(z - prior_z_m))
     return max(roots)
+
+
+#: Root refinement: rounds of evenly spaced samples across the bracketing interval. Each round
+#: shrinks it by _REFINE_POINTS - 1 with one vectorised evaluation, where bisection would need
+#: one (equally costly: the cost is per call, not per depth) evaluation per halving; four
+#: rounds take a 3 cm grid step below 0.5 um, and the linear interpolation in the last
+#: interval below that.
+_REFINE_POINTS = 17
+_REFINE_ROUNDS = 4
+
+
+def _sign_changes(f: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Indices i where f changes sign between i and i + 1, both finite (inf: no return)."""
+    finite = np.isfinite(f)
+    s = np.sign(f)
+    change = finite[:-1] & finite[1:] & (s[:-1] != s[1:])
+    return np.flatnonzero(change)
+
+
+def _refine_root(
+    lo: float,
+    hi: float,
+    f_lo: float,
+    range_m: float,
+    plane: Plane,
+    origin_m: Vec3,
+    rays: Rays,
+    radius_m: float,
+) -> float:
+    """A root of predicted - measured range inside [lo, hi], where f(lo) = ``f_lo`` and the
+    sign changes: the first sign change of each round's samples brackets the next round."""
+    f_hi = -f_lo
+    for _ in range(_REFINE_ROUNDS):
+        zs = np.linspace(lo, hi, _REFINE_POINTS)
+        fs = predicted_range_m(zs, plane, origin_m, rays, radius_m) - range_m
+        fs[0] = f_lo  # the end points are known; recomputing them could flip a zero's sign
+        s = np.sign(fs)
+        change = np.flatnonzero(s[:-1] != s[1:])
+        if len(change) == 0:  # the sign change was at an end (f == 0 there)
+            break
+        i = int(change[0])
+        lo, hi, f_lo, f_hi = float(zs[i]), float(zs[i + 1]), float(fs[i]), float(fs[i + 1])
+    if np.isfinite(f_lo) and np.isfinite(f_hi) and f_hi != f_lo:
+        return lo + (hi - lo) * f_lo / (f_lo - f_hi)
+    return 0.5 * (lo + hi)

@@ -142,6 +142,12 @@ class Localizer:
         self.min_plane_angle_deg = min_plane_angle_deg
         self.pixel_sigma_px = pixel_sigma_px
         self._views: dict[str, _View] = {}
+        # The echo sounder's beam cone, sampled once in body: each frame rotates it to level.
+        self._cone_body: NDArray[np.float64] | None = (
+            cone_rays(rig.echosounder.axis_body, rig.echosounder_beamwidth_deg)
+            if rig.echosounder is not None
+            else None
+        )
 
     # -- planes --------------------------------------------------------------------------
     def edge_plane_body(self, cam: MountedCamera, edge: EdgeLine) -> Plane:
@@ -302,7 +308,8 @@ class Localizer:
         assert mount is not None
         origin = R @ mount.position
         beam = R @ mount.axis_body
-        rays = cone_rays(beam, self.rig.echosounder_beamwidth_deg)
+        assert self._cone_body is not None
+        rays = self._cone_body @ R.T
         prior_z = None
         if prior is not None:
             try:
