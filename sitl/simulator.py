@@ -8,6 +8,7 @@ ground truth that evaluation needs. Nothing here knows about the companion.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import gc
@@ -192,6 +193,12 @@ class CameraWorker:
                 # The parent's objects (some own the descriptors just closed) are never
                 # collected here.
                 gc.freeze()
+                # Batch scheduling: waking this child for a frame must not preempt the
+                # parent, which has its own camera to render and the service to run meanwhile
+                # (with wake-up preemption, a child woken on the parent's core took the core
+                # for its whole render, and the parent's submit() "took" as long).
+                with contextlib.suppress(AttributeError, OSError):
+                    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
                 _serve(camera, Connection(theirs.detach()), self._image, self._mask)
                 code = 0
             finally:

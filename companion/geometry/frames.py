@@ -23,6 +23,7 @@ A rotation named ``R_a_b`` maps vectors expressed in frame *b* to frame *a*:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,6 +78,18 @@ def R_world_level(yaw_rad: float) -> Mat3:
     return rot_z(yaw_rad)
 
 
+@lru_cache(maxsize=64)
+def _mount_rotation(rpy_deg: tuple[float, ...], *, optical: bool) -> Mat3:
+    """A mount's rotation, computed once per orientation: the localizer asks for it several
+    times per frame. Returned read-only, as every caller shares the one array."""
+    r, p, y = np.radians(rpy_deg)
+    R = rotation_from_rpy(float(r), float(p), float(y))
+    if optical:
+        R = R @ R_FORWARD_OPTICAL
+    R.setflags(write=False)
+    return R
+
+
 @dataclass(frozen=True, slots=True)
 class Mount:
     """Where a device sits on the vehicle.
@@ -96,14 +109,13 @@ class Mount:
 
     @property
     def R_body_forward(self) -> Mat3:
-        """Rotation from the device's forward frame to body."""
-        r, p, y = np.radians(self.rpy_deg)
-        return rotation_from_rpy(float(r), float(p), float(y))
+        """Rotation from the device's forward frame to body (read-only: shared)."""
+        return _mount_rotation(tuple(self.rpy_deg), optical=False)
 
     @property
     def R_body_optical(self) -> Mat3:
-        """Rotation from the camera optical frame to body."""
-        return self.R_body_forward @ R_FORWARD_OPTICAL
+        """Rotation from the camera optical frame to body (read-only: shared)."""
+        return _mount_rotation(tuple(self.rpy_deg), optical=True)
 
     @property
     def axis_body(self) -> Vec3:

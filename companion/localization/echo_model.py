@@ -96,7 +96,7 @@ def solve_axis_depth(
     radius_m: float,
     *,
     prior_z_m: float | None = None,
-    n_grid: int = 96,
+    n_grid: int = 32,
 ) -> float:
     """The axis depth (level z, m) whose predicted first return equals ``range_m``.
 

@@ -162,52 +162,81 @@ def level_constraint(sigma_rad: float) -> AxisConstraint:
     return AxisConstraint("level", 0.0, sigma_rad)
 
 
-def _point_and_jacobian(
-    x_m: float, y0: float, z0: float, theta: float, phi: float
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The axis point at level x and its derivatives by (y0, z0, theta, phi), shape (3, 4)."""
-    ct, tt = math.cos(theta), math.tan(theta)
-    cp, tp = math.cos(phi), math.tan(phi)
-    point = np.array([x_m, y0 + x_m * tt, z0 + x_m * tp / ct])
-    jac = np.zeros((3, 4))
-    jac[1, 0] = 1.0
-    jac[2, 1] = 1.0
-    jac[1, 2] = x_m / (ct * ct)
-    jac[2, 2] = x_m * tp * tt / ct
-    jac[2, 3] = x_m / (cp * cp * ct)
-    return point, jac
+@dataclass(frozen=True, slots=True)
+class _Stacked:
+    """The constraints as arrays (one row each), so that residuals and Jacobian are a few
+    vector operations instead of a Python loop per constraint per Gauss-Newton iteration."""
+
+    x_m: NDArray[np.float64]
+    inv_sigma: NDArray[np.float64]
+    normal: NDArray[np.float64]  # (n, 3), zero rows for depth and level
+    offset_m: NDArray[np.float64]
+    value: NDArray[np.float64]
+    is_plane: NDArray[np.bool_]  # plane or tangent
+    is_tangent: NDArray[np.bool_]
+    is_depth: NDArray[np.bool_]
+    is_level: NDArray[np.bool_]
+
+    @staticmethod
+    def of(constraints: Sequence[AxisConstraint]) -> _Stacked:
+        kinds = [c.kind for c in constraints]
+        unknown = set(kinds) - {"plane", "tangent", "depth", "level"}
+        if unknown:
+            raise ValueError(f"unknown constraint kind(s): {', '.join(sorted(unknown))}")
+        zero = np.zeros(3)
+        return _Stacked(
+            x_m=np.array([c.x_m for c in constraints], dtype=np.float64),
+            inv_sigma=1.0 / np.array([c.sigma for c in constraints], dtype=np.float64),
+            normal=np.array(
+                [zero if c.normal is None else c.normal for c in constraints], dtype=np.float64
+            ).reshape(-1, 3),
+            offset_m=np.array([c.offset_m for c in constraints], dtype=np.float64),
+            value=np.array([c.value for c in constraints], dtype=np.float64),
+            is_plane=np.array([k in ("plane", "tangent") for k in kinds], dtype=bool),
+            is_tangent=np.array([k == "tangent" for k in kinds], dtype=bool),
+            is_depth=np.array([k == "depth" for k in kinds], dtype=bool),
+            is_level=np.array([k == "level" for k in kinds], dtype=bool),
+        )
 
 
 def _residuals(
     params: NDArray[np.float64],
-    constraints: Sequence[AxisConstraint],
+    stacked: _Stacked,
     radius_prior: tuple[float, float] | None,
+    fixed_radius_m: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Whitened residuals and their Jacobian by ``params`` ((y0, z0, theta, phi[, radius]));
+    tangent planes use ``fixed_radius_m`` when the radius is not among the parameters."""
     y0, z0, theta, phi = (float(v) for v in params[:4])
-    radius = float(params[4]) if len(params) > 4 else 0.0
     n_par = len(params)
-    rows = len(constraints) + (1 if radius_prior is not None else 0)
+    c = stacked
+    x = c.x_m
+    ct, tt = math.cos(theta), math.tan(theta)
+    cp, tp = math.cos(phi), math.tan(phi)
+    # The axis point at level x, (x, y0 + x tan(theta), z0 + x tan(phi) / cos(theta)), and
+    # the derivatives of its y and z by (y0, z0, theta, phi).
+    py = y0 + x * tt
+    pz = z0 + x * (tp / ct)
+    zeros = np.zeros_like(x)
+    ones = np.ones_like(x)
+    dpy = np.column_stack([ones, zeros, x / (ct * ct), zeros])
+    dpz = np.column_stack([zeros, ones, x * (tp * tt / ct), x / (cp * cp * ct)])
+    nx, ny, nz = c.normal[:, 0], c.normal[:, 1], c.normal[:, 2]
+    radius = float(params[4]) if n_par > 4 else fixed_radius_m
+    dist = nx * x + ny * py + nz * pz - c.offset_m - np.where(c.is_tangent, radius, 0.0)
+    r_lin = np.where(c.is_plane, dist, np.where(c.is_depth, pz - c.value, phi - c.value))
+    j_lin = np.where(
+        c.is_plane[:, None],
+        ny[:, None] * dpy + nz[:, None] * dpz,
+        np.where(c.is_depth[:, None], dpz, np.array([0.0, 0.0, 0.0, 1.0])),
+    )
+    rows = len(x) + (1 if radius_prior is not None else 0)
     r = np.zeros(rows)
     jac = np.zeros((rows, n_par))
-    for i, c in enumerate(constraints):
-        if c.kind == "level":
-            r[i] = (phi - c.value) / c.sigma
-            jac[i, 3] = 1.0 / c.sigma
-            continue
-        point, dp = _point_and_jacobian(c.x_m, y0, z0, theta, phi)
-        if c.kind == "depth":
-            r[i] = (point[2] - c.value) / c.sigma
-            jac[i, :4] = dp[2] / c.sigma
-            continue
-        assert c.normal is not None
-        n = np.asarray(c.normal)
-        dist = float(n @ point) - c.offset_m
-        if c.kind == "tangent":
-            dist -= radius
-            if n_par > 4:
-                jac[i, 4] = -1.0 / c.sigma
-        r[i] = dist / c.sigma
-        jac[i, :4] = (n @ dp) / c.sigma
+    r[: len(x)] = r_lin * c.inv_sigma
+    jac[: len(x), :4] = j_lin * c.inv_sigma[:, None]
+    if n_par > 4:
+        jac[: len(x), 4] = np.where(c.is_tangent, -c.inv_sigma, 0.0)
     if radius_prior is not None:
         r0, sigma_r = radius_prior
         r[-1] = (radius - r0) / sigma_r
@@ -242,22 +271,27 @@ def fit_axis(
         raise
     params = np.array([*start, radius_m] if free_radius else list(start), dtype=np.float64)
     prior = (radius_m, float(radius_sigma_m)) if radius_sigma_m is not None else None
+    stacked = _Stacked.of(constraints)
     weights = np.ones(len(constraints) + (1 if prior is not None else 0))
     for _ in range(iterations):
-        r, jac = _residuals(params, constraints, prior)
+        r, jac = _residuals(params, stacked, prior, radius_m)
         if huber_k is not None:
             weights = np.sqrt(np.minimum(1.0, huber_k / np.maximum(np.abs(r), 1e-12)))
             r, jac = r * weights, jac * weights[:, None]
+        # The normal equations (4 or 5 unknowns): a fraction of lstsq's SVD cost per step. A
+        # poorly conditioned system is caught by the singular values after the loop.
         try:
-            step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+            step = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
         except np.linalg.LinAlgError as err:
             raise DegenerateGeometryError(f"axis least squares failed: {err}") from err
+        if not np.all(np.isfinite(step)):
+            raise DegenerateGeometryError("axis least squares diverged")
         params = params + step
         if abs(float(params[2])) > _MAX_THETA_RAD or abs(float(params[3])) > _MAX_THETA_RAD:
             raise DegenerateGeometryError("fitted axis turned perpendicular to level x")
         if float(np.max(np.abs(step[:4]))) < 1e-9:
             break
-    r, jac = _residuals(params, constraints, prior)
+    r, jac = _residuals(params, stacked, prior, radius_m)
     r, jac = r * weights, jac * weights[:, None]
     normal = jac.T @ jac
     # Conditioning, not just invertibility: a near-singular normal matrix is a degenerate view.

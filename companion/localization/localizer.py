@@ -381,6 +381,7 @@ class Localizer:
         with their standard deviations is rejected (:data:`_FUSED_MAX_CHI2_PER_DOF`).
         """
         singles: dict[str, Localization] = {}
+        # Mono-diameter is only the fallback start and check: skipped when stereo works.
         for single in ("stereo", "mono-diameter"):
             try:
                 loc = self._single(single, names, detections, R, None, prior)
@@ -389,6 +390,7 @@ class Localizer:
                 continue
             if loc is not None:
                 singles[single] = loc
+                break
         views = [self._planes_level(n, detections, R) for n in names]
         # The echo depth rests on a flat-floor model that fails near bends, rocks, free
         # spans and risers; against a solution that does not use it (stereo, else the

@@ -1,0 +1,132 @@
+"""The axis least squares (companion.localization.fusion) against a known axis.
+
+Constraints are built from a true axis by geometry alone (planes that contain it, planes
+tangent to a cylinder around it, its depth, its elevation), so the fit must return that axis;
+with noise of the stated standard deviations added, the spread of many fits must match the
+covariance the fit reports (first-order propagation is exact for small noise).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.geometry.lines import DegenerateGeometryError, PipeLine
+from companion.localization.fusion import (
+    AxisConstraint,
+    depth_constraint,
+    fit_axis,
+    level_constraint,
+)
+
+TRUE = (0.12, 1.65, math.radians(4.0), math.radians(1.5))  # y0, z0, theta, phi
+RADIUS_M = 0.15
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _normals(line: PipeLine) -> list[np.ndarray]:
+    """Four unit normals perpendicular to the axis, at different angles around it."""
+    d = line.direction
+    e1 = _unit(np.cross(d, [0.0, 0.0, 1.0]))
+    e2 = np.cross(d, e1)
+    return [_unit(math.cos(a) * e1 + math.sin(a) * e2) for a in (0.3, 1.2, 2.0, 2.9)]
+
+
+def _constraints(line: PipeLine, sigma_m: float, kind: str) -> list[AxisConstraint]:
+    """Each normal's plane, at two stretches of the axis (x = 0.5 and 2.0 m): containing the
+    axis ("plane"), or one radius from it with the axis on its positive side ("tangent")."""
+    out = []
+    for n in _normals(line):
+        for x in (0.5, 2.0):
+            p = line.point_at_x(x)
+            offset = float(n @ p) - (RADIUS_M if kind == "tangent" else 0.0)
+            out.append(AxisConstraint(kind, x, sigma_m, normal=n, offset_m=offset))
+    return out
+
+
+@pytest.mark.parametrize("kind", ["plane", "tangent"])
+def test_exact_constraints_give_the_axis_back(kind: str) -> None:
+    truth = PipeLine.from_params(*TRUE)
+    start = PipeLine.from_params(0.3, 1.4, math.radians(-3.0), math.radians(4.0))
+    fit = fit_axis(_constraints(truth, 0.002, kind), start, radius_m=RADIUS_M)
+    np.testing.assert_allclose(fit.line.params(), TRUE, atol=1e-9)
+    assert fit.chi2 < 1e-12
+    assert fit.dof == 8 - 4
+
+
+def test_free_radius_is_measured_by_tangent_planes() -> None:
+    truth = PipeLine.from_params(*TRUE)
+    fit = fit_axis(
+        _constraints(truth, 0.002, "tangent"),
+        truth,
+        radius_m=0.2,  # a wrong prior, loosely held: the planes measure 0.15 m
+        radius_sigma_m=1.0,
+    )
+    assert fit.radius_m == pytest.approx(RADIUS_M, abs=1e-4)
+
+
+def test_depth_and_level_pin_what_one_plane_leaves_free() -> None:
+    # One camera's bisector plane (vertical, containing the axis) leaves z and phi free; the
+    # echo sounder's depth and the level-floor assumption fix them.
+    truth = PipeLine.from_params(0.1, 1.7, math.radians(5.0), 0.0)
+    d = truth.direction
+    n = _unit(np.cross(d, [0.0, 0.0, 1.0]))
+    plane = [
+        AxisConstraint("plane", x, 0.002, normal=n, offset_m=float(n @ truth.point_at_x(x)))
+        for x in (0.5, 2.0)
+    ]
+    with pytest.raises(DegenerateGeometryError):
+        fit_axis(plane, truth, radius_m=RADIUS_M)
+    depth = depth_constraint(0.3, float(truth.point_at_x(0.3)[2]), 0.01)
+    fit = fit_axis([*plane, depth, level_constraint(0.01)], PipeLine.from_params(0, 1, 0, 0.1),
+                   radius_m=RADIUS_M)
+    np.testing.assert_allclose(fit.line.params(), truth.params(), atol=1e-9)
+
+
+def test_covariance_matches_the_spread_of_noisy_fits() -> None:
+    rng = np.random.default_rng(5)
+    truth = PipeLine.from_params(*TRUE)
+    sigma_m = 0.003
+    exact = _constraints(truth, sigma_m, "tangent")
+    exact.append(depth_constraint(0.8, float(truth.point_at_x(0.8)[2]), 0.01))
+    reported = fit_axis(exact, truth, radius_m=RADIUS_M).covariance
+    estimates = []
+    for _ in range(400):
+        noisy = [
+            AxisConstraint(
+                c.kind, c.x_m, c.sigma, normal=c.normal,
+                offset_m=c.offset_m + (rng.normal(0.0, c.sigma) if c.normal is not None else 0.0),
+                value=c.value + (rng.normal(0.0, c.sigma) if c.kind == "depth" else 0.0),
+            )
+            for c in exact
+        ]
+        estimates.append(fit_axis(noisy, truth, radius_m=RADIUS_M).line.params())
+    empirical = np.cov(np.array(estimates).T)
+    # 400 samples: a variance is estimated to about +-7 % (1 sigma); allow 25 %.
+    np.testing.assert_allclose(np.diag(empirical), np.diag(reported), rtol=0.25)
+    corr_e = empirical / np.sqrt(np.outer(np.diag(empirical), np.diag(empirical)))
+    corr_r = reported / np.sqrt(np.outer(np.diag(reported), np.diag(reported)))
+    np.testing.assert_allclose(corr_e, corr_r, atol=0.15)
+
+
+def test_huber_weights_limit_one_bad_depth() -> None:
+    truth = PipeLine.from_params(*TRUE)
+    good = _constraints(truth, 0.002, "tangent")
+    bad = depth_constraint(0.8, float(truth.point_at_x(0.8)[2]) + 0.5, 0.01)  # 50 sigma off
+    plain = fit_axis([*good, bad], truth, radius_m=RADIUS_M)
+    robust = fit_axis([*good, bad], truth, radius_m=RADIUS_M, huber_k=1.5)
+    z_true = float(truth.point_at_x(1.0)[2])
+    err_plain = abs(float(plain.line.point_at_x(1.0)[2]) - z_true)
+    err_robust = abs(float(robust.line.point_at_x(1.0)[2]) - z_true)
+    assert err_robust < 0.5 * err_plain
+
+
+def test_an_unknown_constraint_kind_is_an_error() -> None:
+    truth = PipeLine.from_params(*TRUE)
+    with pytest.raises(ValueError, match="unknown constraint kind"):
+        fit_axis([AxisConstraint("sideways", 0.0, 1.0)], truth, radius_m=RADIUS_M)
