@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -214,6 +215,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         return 0
     batch = Path(args.batch)
     frames = failed = localized = 0
+    t0 = time.perf_counter()
     try:
         for record in localize_batch(offline, batch):
             frames += 1
@@ -222,8 +224,11 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             sys.stdout.write(json.dumps(record) + "\n")
     except FrameError as err:
         return _error(f"localize: {err}")
+    elapsed_s = time.perf_counter() - t0
+    rate = f", {frames / elapsed_s:.1f} frames/s" if frames and elapsed_s > 0 else ""
     sys.stderr.write(
-        f"localize: {frames} frames from {batch}: {localized} localized, {failed} errors\n"
+        f"localize: {frames} frames from {batch}: {localized} localized, {failed} errors "
+        f"in {elapsed_s:.2f} s{rate}\n"
     )
     return 0
 
