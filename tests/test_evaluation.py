@@ -156,6 +156,24 @@ def test_edge_window_counts_by_hand() -> None:
         match_edge_pixels(det, truth, -1)
 
 
+def test_a_detected_edge_is_scored_as_the_detector_reports_it() -> None:
+    """An edge with its seen polyline is rasterised along that polyline (a bend the straight
+    segment cannot follow scores as the bend); without one, along its straight segment."""
+    from companion.evaluation.report import _edge_curve, _edge_pixels
+    from companion.perception.base import EdgeLine
+
+    camera = load_rig(DEFAULT_RIG_PATH).cameras["left"].camera
+    # A bend: u = 100 for v in 0..50, then u = 100 + (v - 50) for v in 50..100.
+    bend = np.array([[100.0, 0.0], [100.0, 50.0], [150.0, 100.0]])
+    edge = EdgeLine(bend[:2], (100.0, 0.0), (100.0, 50.0), None, bend)
+    px = _edge_pixels([_edge_curve(edge, camera)], 640, 480)
+    assert len(px) == 51 + 50  # one pixel per row of each segment, the corner shared
+    assert {(150, 100), (125, 75), (100, 0)} <= {tuple(p) for p in px.tolist()}
+    straight = EdgeLine(bend[:2], (100.0, 0.0), (100.0, 50.0))
+    px = _edge_pixels([_edge_curve(straight, camera)], 640, 480)
+    assert {tuple(p) for p in px.tolist()} == {(100, v) for v in range(51)}
+
+
 def test_seed001_table1_from_its_confusion_matrix() -> None:
     """Seed 001's Figure 8 counts (TP 583, FP 20, FN 15) as exact pixel sets give its Table 1
     precision, recall and F1; its IoU (96.49) and Dice (98.22) do not follow from them (for

@@ -210,3 +210,101 @@ def test_total_least_squares_line_is_the_principal_axis():
         np.testing.assert_allclose(p, sel.mean(axis=0), atol=1e-9)
         normal = np.array([-vt[0][1], vt[0][0]])
         assert rms == pytest.approx(float(np.sqrt(np.mean(((sel - p) @ normal) ** 2))), rel=1e-9)
+
+
+def _truth_rows_covered(poly: np.ndarray, truth: np.ndarray, tol_px: float) -> float:
+    """Share of a true edge's samples (every image row it crosses) within ``tol_px`` of the
+    detected polyline."""
+    return float(np.mean(_segment_distance(truth, poly) <= tol_px))
+
+
+@pytest.mark.parametrize("camera", ["left", "right"])
+def test_the_reported_edge_runs_along_the_whole_visible_silhouette(camera):
+    """The edge polyline (what pixel metrics rasterise) lies on the true silhouette and covers
+    it from image border to image border, including the thin far end on the wide camera
+    (seen by following the edge past the segmented blob)."""
+    cam = SimCamera(SPECS[camera], np.random.default_rng(7))
+    R = R_from_rpy(0.0, math.radians(-2.0), math.radians(4.0))
+    frame = cam.render(0.0, R, np.array([10.0, 0.1, 8.36]), PIPE, 10.0)
+    det = PipetrackDetector(RIG.cameras[camera].camera).detect(frame.image)
+    assert det is not None
+    truth = [np.asarray(e) for e in frame.truth.edges_px[0] if e is not None]
+    for edge in det.edges:
+        poly = edge.polyline_px
+        assert poly is not None and len(poly) >= 30
+        d = np.min([_segment_distance(poly, t) for t in truth], axis=0)
+        assert np.percentile(d, 95) < 1.5
+        # Every true edge row within the metric's 2 px of one of the detected edges.
+        cover = max(_truth_rows_covered(poly, t, 2.0) for t in truth)
+        assert cover > 0.95
+
+
+def test_a_pipe_cut_by_the_image_border_has_no_edge_on_the_border():
+    """The left camera sees the pipe's far silhouette run out through the image's left border
+    part way down: the blob boundary along the border is not an edge, so each reported edge
+    lies on a true silhouette, none along the border."""
+    cam = SimCamera(SPECS["left"], np.random.default_rng(9))
+    R = R_from_rpy(0.0, math.radians(-2.0), 0.0)
+    frame = cam.render(0.0, R, np.array([10.0, 0.6, 8.36]), PIPE, 10.0)
+    truth = [np.asarray(e) for e in frame.truth.edges_px[0] if e is not None]
+    assert len(truth) == 2 and min(float(t[:, 0].min()) for t in truth) < 1.0  # cut
+    det = PipetrackDetector(RIG.cameras["left"].camera).detect(frame.image)
+    assert det is not None
+    for edge in det.edges:
+        assert edge.points_px[:, 0].min() > 1.0
+        d = np.min([_segment_distance(edge.points_px, t) for t in truth], axis=0)
+        assert np.median(d) < 1.0
+        assert np.percentile(d, 95) < 2.0
+
+
+def _analytic_pipe(left_u0: float, rng: np.random.Generator) -> tuple[np.ndarray, tuple]:
+    """A textured floor with a brighter band between u = left_u0 + 0.1 v and that + 90 px
+    (raw pixels, no camera model); returns the image and the two edges' u(v)."""
+    h, w = 480, 640
+    texture = 1.0 + 0.18 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u, right_u = left_u0 + 0.1 * vv, left_u0 + 90.0 + 0.1 * vv
+    inside = (uu > left_u) & (uu < right_u)
+    img = np.where(inside[..., None], np.array([60.0, 170.0, 150.0]),
+                   np.array([90.0, 110.0, 100.0])) * texture[..., None]
+    img = np.clip(img + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
+def test_with_one_edge_out_of_view_the_image_is_none_without_segmenting_each_frame():
+    """Only one silhouette edge in view (the band's left edge beyond the image border): no
+    two-edge detection. The detector follows the visible edge (a one-edge prior) and reports
+    none frame after frame without re-running the whole-image segmentation, and finds both
+    edges again once the band is back in view."""
+    rng = np.random.default_rng(21)
+    det = _CountingDetector(full_every=10)
+    results = []
+    for i in range(6):
+        img, _ = _analytic_pipe(-70.0 + 2.0 * i, rng)  # left edge at u < -10: out of view
+        results.append(det.detect(img))
+    assert all(r is None for r in results)
+    assert det.full_passes <= 2  # the first frame (and slack for one re-check)
+    img, (left_u, right_u) = _analytic_pipe(200.0, rng)
+    found = det.detect(img)
+    assert found is not None
+    for edge, true_u in zip(sorted(found.edges, key=lambda e: e.p0_px[0] + e.p1_px[0]),
+                            (left_u, right_u), strict=True):
+        u, v = edge.points_px[:, 0], edge.points_px[:, 1]
+        assert np.median(np.abs(u - true_u[np.clip(np.round(v).astype(int), 0, 479)])) < 1.0
+
+
+@pytest.mark.parametrize("scale", [1, 4])
+def test_other_segmentation_scales_find_the_same_silhouette(scale):
+    """The segmentation's resolution only seeds the full-resolution refine: at full and at
+    quarter resolution the edges still lie on the true silhouette."""
+    cam = SimCamera(SPECS["left"], np.random.default_rng(7))
+    R = R_from_rpy(0.0, math.radians(-2.0), math.radians(5.0))
+    frame = cam.render(0.0, R, np.array([10.0, 0.2, 8.36]), PIPE, 10.0)
+    det = PipetrackDetector(RIG.cameras["left"].camera, segment_scale=scale).detect(frame.image)
+    assert det is not None
+    truth = [np.asarray(e) for e in frame.truth.edges_px[0] if e is not None]
+    for edge in det.edges:
+        d = np.min([_segment_distance(edge.points_px, t) for t in truth], axis=0)
+        assert np.median(d) < 1.0
+    with pytest.raises(ValueError):
+        PipetrackDetector(segment_scale=3)

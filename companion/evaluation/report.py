@@ -243,11 +243,15 @@ def _frame_errors(loc: Localization | None, truth: Any) -> Errors:
 
 
 def _edge_curve(edge: EdgeLine, camera: PinholeCamera) -> NDArray[np.float64]:
-    """A detected edge line as a pixel polyline: the straight segment between its end points,
-    or, for a detector that fitted it in undistorted coordinates (``points_norm`` given), that
-    straight line's image through the lens distortion, sampled every ~2 px."""
+    """A detected edge line as a pixel polyline: the edge as the detector saw it when it
+    reports that (``polyline_px``: its samples along the whole visible edge, following a bend
+    or the lens), else the straight segment between its end points, or, for a detector that
+    fitted it in undistorted coordinates (``points_norm`` given), that straight line's image
+    through the lens distortion, sampled every ~2 px."""
     import numpy as np
 
+    if edge.polyline_px is not None and len(edge.polyline_px) >= 2:
+        return np.asarray(edge.polyline_px, dtype=np.float64)
     ends = np.array([edge.p0_px, edge.p1_px], dtype=np.float64)
     if edge.points_norm is None:
         return ends

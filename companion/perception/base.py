@@ -19,12 +19,18 @@ class EdgeLine:
     :param points_norm: the same samples undistorted to normalized coordinates (x/z, y/z) by
         the camera model the detector was given, or None; saves the localizer undistorting
         them a second time.
+    :param polyline_px: the edge as it was seen, (m, 2) pixels in order along the pipe, or
+        None: the detector's samples over the whole visible length of the edge, which follow
+        a bend or the lens distortion where the straight segment cannot (the fitted segment
+        may cover only the nearest part of a bending pipe). Pixel metrics use it; the
+        localizer uses the straight fit.
     """
 
     points_px: NDArray[np.float64]
     p0_px: tuple[float, float]
     p1_px: tuple[float, float]
     points_norm: NDArray[np.float64] | None = None
+    polyline_px: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,20 +1,31 @@
-"""pipetrack's first detector.
+"""pipetrack's own detector (issue 5, 1c).
 
-1. Flat-field at half resolution: divide out a robust smooth background per channel (water
-   attenuation, lamps and vignetting make the seafloor a ramp that a global threshold would
-   split instead of pipe against floor).
+1. Flat-field at half resolution (``segment_scale``): divide out a robust smooth background
+   per channel (water attenuation, lamps and vignetting make the seafloor a ramp that a global
+   threshold would split instead of pipe against floor).
 2. Learn the floor's colour statistics (its texture's 3 x 3 covariance, with the pipe trimmed
    out) and segment what lies more than a few floor standard deviations from it (Mahalanobis
    distance: a pipe that differs from the floor in colour but not in brightness is found), with
    Otsu's split of that distance when it is higher; keep the largest elongated blob.
 3. Scan the blob's two boundaries across the pipe's image direction (rows when the pipe runs up
-   and down the image, columns otherwise).
+   and down the image, columns otherwise). Where the blob runs into the image border, its
+   boundary is the border, not an edge: those samples are dropped. A pipe with one side beyond
+   the border has no two-edge detection; its visible edge is followed frame to frame (a
+   one-edge prior) so that the image is reported as none without segmenting it again.
 4. Refine every boundary sample to subpixel accuracy at full resolution at the gradient peak of
-   Fisher's discriminant between blob and floor (the channel mix that separates them best).
+   Fisher's discriminant between blob and floor (the channel mix that separates them best),
+   then follow each edge past the blob's ends (the far end of a pipe, a few pixels wide, is
+   lost by the segmentation), averaging along the edge, up to the image border or to where
+   the edge fades. The samples, cleaned of isolated outliers, are the edge as seen
+   (:attr:`~companion.perception.base.EdgeLine.polyline_px`), bend and lens distortion
+   included.
 5. Fit each edge as a straight line in *undistorted* coordinates when the camera model is
-   known (a straight pipe is a straight line only after undistortion), with outlier rejection.
+   known (a straight pipe is a straight line only after undistortion), with outlier rejection;
+   a pipe that bends in view is fitted on its nearest samples (the localizer uses the line).
 
-Issue 5 adds the two seed-faithful detectors and a faster, tracker-guided one.
+Frame to frame, the previous frame's edges, moved as they moved the frame before, are searched
+for on a few scan lines, shifted by the offset found there, and refined (steps 4 and 5 only);
+the whole-image segmentation runs when that fails its checks and every ``full_every`` frames.
 """
 
 from __future__ import annotations
@@ -36,13 +47,56 @@ log = logging.getLogger(__name__)
 
 Points = NDArray[np.float64]
 
-#: In the frame-to-frame pass, both edges need this share of their samples on a clear step.
+#: In the frame-to-frame pass, each edge needs this share of its samples on a clear step.
 _MIN_VALID = 0.7
 #: Half widths of the edge search window, full-resolution px: around the blob boundary (within
 #: a pixel or two of the edge), and around the previous frame's edge (off by the image motion
 #: since: 16 px is ~1 deg of yaw at 10 Hz on the narrow camera).
 _HALF_WINDOW_FULL_PX = 10
-_HALF_WINDOW_NEAR_PX = 16
+_HALF_WINDOW_NEAR_PX = 6
+#: Frame to frame, the previous edge, moved as it moved the frame before, is first searched
+#: this far either side (px) on every fifth scan line (at least eight per edge), for the
+#: change of image motion since (roll at up to 17 deg/s, the pass's peak, moves the narrow
+#: camera's image ~29 px between 10 Hz frames; right after a whole-image segmentation the
+#: motion is not known); the edge is then refined within :data:`_HALF_WINDOW_NEAR_PX` of the
+#: previous edge moved by it.
+_HALF_WINDOW_SEARCH_PX = 40
+_SEARCH_EVERY = 5
+#: ... and this far (px) when the edges' motion since the frame before is known and already
+#: applied: the motion changes by a few pixels per frame (roll accelerating at 29 deg/s^2,
+#: the pass's peak, changes the narrow camera's image motion by ~5 px from frame to frame).
+_HALF_WINDOW_MOVING_PX = 20
+#: Frame to frame, a detection whose line-fit quality fell more than this below the previous
+#: frame's is taken as lost (the whole-image segmentation runs instead).
+_WARM_FIT_SLACK = 0.15
+#: ... and without the search (the edges refined right where last frame's motion puts them),
+#: this share of valid samples and this slack.
+_PREDICTED_MIN_VALID = 0.9
+_PREDICTED_FIT_SLACK = 0.05
+#: Following an edge past its known samples (:func:`_extend`): scan lines predicted per step,
+#: the search half window (px) around the prediction, the largest offset from it accepted
+#: (px, plus a share of the distance predicted ahead), and the samples the prediction is
+#: extrapolated from.
+_EXTEND_CHUNK = 10
+_EXTEND_HALF_WINDOW_PX = 5
+_EXTEND_TOL_PX = 1.0
+_EXTEND_TOL_PER_PX = 0.025
+_EXTEND_FIT_SAMPLES = 6
+#: ... and the step it needs there, in multiples of the edge's gradient noise (lower than the
+#: first refine's 3: a step where the edge is predicted to within a pixel or two is much less
+#: likely to be texture than the strongest step anywhere in a wide window).
+_EXTEND_CLEAR = 1.5
+#: ... averaged over this many scan lines either side along the edge's course (the far end of
+#: a pipe fades into the water: the longer sum lifts it out of the noise, the step growing
+#: with the lines summed and the noise with their square root), whose noise is the first
+#: refine's (three lines) times sqrt(lines / 3).
+_EXTEND_HALF_LINES = 6
+_EXTEND_NOISE_SCALE = math.sqrt((2 * _EXTEND_HALF_LINES + 1) / 3.0)
+#: A sample further than this from the running median of its neighbours is dropped from the
+#: edge's polyline (an isolated speck of marine snow on the edge), px.
+_POLYLINE_TOL_PX = 1.5
+
+Track = tuple[Points, Points]  # (scan-line coordinates, positions across them), sorted
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,31 +106,42 @@ class _Prior:
     :param vertical: the pipe runs up and down the image (scan rows), else across (columns).
     :param weights: the BGR channel mix in which the pipe is brighter than the floor.
     :param contrast: the segmentation's contrast score in [0, 1], carried to the confidence.
-    :param edges: the fitted low-side and high-side edges.
+    :param tracks: the low-side and high-side edges' samples as seen (scan-line coordinate,
+        position across it), full-resolution px; None for the high side when that edge was
+        out of view (the pipe cut by the image border: a one-edge prior).
+    :param motion: per edge, how it moved in the image since the frame before, as the offset
+        across the scan lines ``a + b * row`` (px; ``(a, b)``), or None when unknown: the
+        next frame is predicted to move alike (roll and yaw change smoothly at 10 Hz).
+    :param fit_quality: the detection's line-fit quality in [0, 1] (see :meth:`_edges`).
     """
 
     vertical: bool
     weights: NDArray[np.float64]
     contrast: float
-    edges: tuple[EdgeLine, EdgeLine] | None = None
+    tracks: tuple[Track, Track | None] | tuple[Track | None, Track] | None = None
+    motion: tuple[tuple[float, float], tuple[float, float]] | None = None
+    fit_quality: float = 0.0
 
-    def predict(self, step_px: int) -> tuple[Points, Points, Points]:
-        """Scan lines over the edges' previous extent, every ``step_px``, with each edge's
-        previous position on them (its fitted end points, joined by a straight line)."""
-        assert self.edges is not None
-        axis = 1 if self.vertical else 0  # the scan coordinate: v for vertical pipes
-        lo_e, hi_e = self.edges
-        ends = np.array([lo_e.p0_px, lo_e.p1_px, hi_e.p0_px, hi_e.p1_px], dtype=np.float64)
-        start = math.floor(float(ends[:, axis].min()) / step_px) * step_px + 1.0
-        rows = np.arange(start, float(ends[:, axis].max()) + 1.0, float(step_px))
-        coarse = []
-        for a, b in ((ends[0], ends[1]), (ends[2], ends[3])):
-            span = b[axis] - a[axis]
-            if abs(span) < 1e-9:
-                return rows[:0], rows[:0], rows[:0]
-            t = (rows - a[axis]) / span
-            coarse.append(a[1 - axis] + t * (b[1 - axis] - a[1 - axis]))
-        return rows, coarse[0], coarse[1]
+    def predict(self, step_px: int) -> tuple[Track | None, Track | None]:
+        """Scan lines every ``step_px`` over each edge's previous extent, with the edge's
+        previous position on them (interpolated between its samples, so a bend or the lens
+        distortion carries over), or None for an edge that was not in view."""
+        assert self.tracks is not None
+        out: list[Track | None] = []
+        for track in self.tracks:
+            if track is None:
+                out.append(None)
+                continue
+            r, p = track
+            rows = np.arange(float(r[0]), float(r[-1]) + 0.5, float(step_px))
+            if rows[-1] != r[-1]:  # the edge's last sample, often on the image border
+                rows = np.append(rows, r[-1])
+            pos = np.interp(rows, r, p)
+            if self.motion is not None:
+                a, b = self.motion[len(out)]
+                pos = pos + a + b * rows
+            out.append((rows, pos))
+        return out[0], out[1]
 
 
 class PipetrackDetector(Detector):
@@ -93,6 +158,9 @@ class PipetrackDetector(Detector):
         reported as none.
     :param full_every: while a pipe is in view, the whole-image segmentation still runs at
         least every this many frames (1: every frame, no frame-to-frame reuse).
+    :param segment_scale: the whole-image segmentation runs at 1 / this of the resolution (1,
+        2 or 4); the edges are always refined at full resolution.
+    :raises ValueError: for another ``segment_scale``.
     """
 
     def __init__(
@@ -105,7 +173,11 @@ class PipetrackDetector(Detector):
         straight_tol_px: float = 0.8,
         min_confidence: float = 0.2,
         full_every: int = 10,
+        segment_scale: int = 2,
     ) -> None:
+        if segment_scale not in (1, 2, 4):
+            raise ValueError(f"segment_scale must be 1, 2 or 4, got {segment_scale}")
+        self.segment_scale = segment_scale
         self.min_confidence = min_confidence
         self.full_every = full_every
         self._prior: _Prior | None = None
@@ -124,18 +196,42 @@ class PipetrackDetector(Detector):
         While the previous frame had a detection, its edges are refined in the new image
         first (a 10 Hz camera moves a few pixels per frame); the whole-image segmentation
         runs when that fails its checks, and at least every ``full_every`` frames so that
-        a better candidate can take over.
+        a better candidate can take over. A pipe with one edge beyond the image border has
+        no two-edge detection: the visible edge is followed frame to frame (a one-edge
+        prior) and the image reported as none without segmenting it again, until the other
+        edge comes into view.
         """
         bgr: NDArray[np.uint8] = (
             image if image.ndim == 3 else np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
         )
         det = None
-        if self._prior is not None and self._since_full < self.full_every:
-            det = self._edges(bgr, self._prior, *self._prior.predict(self.step_px))
+        prior = self._prior
+        if prior is not None and self._since_full < self.full_every:
             self._since_full += 1
-        if det is None:
-            det = self._detect_full(bgr)
-            self._since_full = 0
+            lo, hi = prior.predict(self.step_px)
+            if lo is not None and hi is not None and prior.motion is not None:
+                # Moved as they moved the frame before: usually right there. Held to stricter
+                # checks than after the search (the narrow window would otherwise settle on
+                # whatever step lies in it when the motion changed).
+                det = self._edges(
+                    bgr, prior, lo, hi, previous=prior, min_valid=_PREDICTED_MIN_VALID,
+                    min_fit_quality=prior.fit_quality - _PREDICTED_FIT_SLACK,
+                )
+                if det is not None:
+                    return det
+            if lo is not None and hi is not None:
+                lo, hi = self._moved(bgr, prior, lo, hi)
+                if lo is not None and hi is not None:
+                    det = self._edges(
+                        bgr, prior, lo, hi, previous=prior,
+                        min_fit_quality=prior.fit_quality - _WARM_FIT_SLACK,
+                    )
+                    if det is not None:
+                        return det
+            elif self._one_edge_still(bgr, prior, lo if lo is not None else hi):
+                return None
+        det = self._detect_full(bgr)
+        self._since_full = 0
         return det
 
     def reset(self) -> None:
@@ -143,10 +239,11 @@ class PipetrackDetector(Detector):
         self._prior = None
 
     def _detect_full(self, bgr: NDArray[np.uint8]) -> Detection | None:
-        self._prior = None
+        previous, self._prior = self._prior, None
         h, w = bgr.shape[:2]
+        f = self.segment_scale
         small = np.asarray(
-            cv2.resize(bgr, (w // 2, h // 2), interpolation=cv2.INTER_AREA), dtype=np.float32
+            cv2.resize(bgr, (w // f, h // f), interpolation=cv2.INTER_AREA), dtype=np.float32
         )
         # Flat-field: divide out the smooth illumination (attenuation, lamps, vignetting) per
         # channel, so a seafloor texture becomes multiplicative noise around zero.
@@ -158,10 +255,12 @@ class PipetrackDetector(Detector):
         # Average over a few pixels: a pipe is tens of pixels wide, sensor noise is per pixel,
         # so this lifts a faint pipe (turbid water) out of the noise. Edges are refined on the
         # full-resolution image, not on this.
-        x = cv2.blur(x, (_SMOOTH_PX, _SMOOTH_PX))
+        smooth = max(3, (2 * _SMOOTH_PX) // f | 1)  # _SMOOTH_PX at half resolution, odd
+        x = cv2.blur(x, (smooth, smooth))
         # The floor's texture statistics, robustly (the pipe is the outlier), and every
         # pixel's Mahalanobis distance from them: colour-aware, contrast-adaptive.
-        whiten = _floor_whitener(x[::8, ::8].reshape(-1, 3))
+        every = max(1, 16 // f)  # ~1200 samples of a 640 x 480 image at any scale
+        whiten = _floor_whitener(x[::every, ::every].reshape(-1, 3))
         if whiten is None:
             return None
         y = cv2.transform(x, whiten)
@@ -202,58 +301,223 @@ class PipetrackDetector(Detector):
         weights *= 1.0 / max(float(np.abs(weights).sum()), 1e-12)
         separation = float(np.sqrt(mu @ lda))
         long_axis = evecs[:, 1]
-        step = max(1, self.step_px // 2)
+        step = max(1, self.step_px // f)
         vertical = abs(long_axis[1]) >= abs(long_axis[0])
         b = blob if vertical else blob.T
         lo, hi, rows = _scan(b, step)
-        # Half-size pixel i covers full-size pixels 2i and 2i+1 (centre 2i + 0.5); scan the
-        # full-size row 2i + 1 (the 3-row window of _refine then covers 2i .. 2i + 2).
-        lo_full, hi_full, rows_full = 2.0 * lo + 0.5, 2.0 * hi + 0.5, 2.0 * rows + 1.0
-        contrast = float(np.clip((separation - _MIN_SIGMA) / _MIN_SIGMA, 0.0, 1.0))
+        # Where the blob runs into the image border, its boundary there is the border, not a
+        # pipe edge: those samples are dropped before refining (refined, they would settle on
+        # whatever step lies near the border).
+        lo_in = lo > 0.0
+        hi_in = hi < b.shape[1] - 1.0
+        # Segmented pixel i covers full-size pixels f i .. f i + f - 1 (a boundary at i - 0.5
+        # there is at f i - 0.5 in full size); scan the full-size row f i + f // 2 (for f = 2
+        # the 3-row window of _refine then covers 2i .. 2i + 2).
+        rows_full = f * rows + float(f // 2)
+        lo_track = (rows_full[lo_in], f * (lo[lo_in] + 0.5) - 0.5)
+        hi_track = (rows_full[hi_in], f * (hi[hi_in] + 0.5) - 0.5)
+        contrast = min(max((separation - _MIN_SIGMA) / _CONTRAST_SPAN_SIGMA, 0.0), 1.0)
         prior = _Prior(vertical, weights, contrast)
+        n_min = 5
+        if len(lo_track[0]) < n_min or len(hi_track[0]) < n_min:
+            # One side of the pipe lies beyond the border: follow the visible one.
+            self._keep_one_edge(bgr, prior, lo_track, hi_track, n_min)
+            return None
         return self._edges(
-            bgr, prior, rows_full, lo_full, hi_full, min_valid=0.0,
-            half_window_px=_HALF_WINDOW_FULL_PX
+            bgr, prior, lo_track, hi_track, min_valid=0.0, half_window_px=_HALF_WINDOW_FULL_PX,
+            previous=previous,
         )
+
+    def _keep_one_edge(
+        self, bgr: NDArray[np.uint8], prior: _Prior, lo: Track, hi: Track, n_min: int
+    ) -> None:
+        """Remember the one visible edge of a pipe cut by the border (a one-edge prior)."""
+        sign, track = (1.0, lo) if len(lo[0]) >= len(hi[0]) else (-1.0, hi)
+        if len(track[0]) < n_min:
+            return
+        got = self._track_edge(bgr, prior, track, sign, 0.0, _HALF_WINDOW_FULL_PX)
+        if got is None:
+            return
+        tracks = (got, None) if sign > 0 else (None, got)
+        self._prior = dataclasses.replace(prior, tracks=tracks)
+
+    def _one_edge_still(self, bgr: NDArray[np.uint8], prior: _Prior, track: Track | None) -> bool:
+        """With a one-edge prior: whether the visible edge is still there and the other still
+        out of view (then the image has no two-edge detection, and the whole-image
+        segmentation is not run); updates the prior. False sends the image to the
+        segmentation.
+
+        The other edge would show as a step of the opposite sign between the visible edge
+        and the border where the blob was cut, on a line; every fourth scan line is searched
+        for it.
+        """
+        if track is None or prior.tracks is None:
+            return False
+        sign = 1.0 if prior.tracks[0] is not None else -1.0
+        track = self._moved(bgr, prior, track, track)[0 if sign > 0 else 1]
+        if track is None:
+            self._prior = None
+            return False
+        got = self._track_edge(bgr, prior, track, sign, _MIN_VALID, _HALF_WINDOW_NEAR_PX)
+        if got is None:
+            self._prior = None
+            return False
+        rows, pos = got[0][::4], got[1][::4]
+        h, w = bgr.shape[:2]
+        across = w if prior.vertical else h
+        # The cut side: beyond the visible low-side edge lies the high side, and vice versa.
+        border = across - 1.0 if sign > 0 else 0.0
+        mid = 0.5 * (pos + border)
+        half = int(min(max(float(np.max(np.abs(border - pos))) / 2.0, 4.0), 160.0))
+        other = _refine(bgr, prior.vertical, prior.weights, rows, mid, -sign, half)
+        # Only steps clear of the visible edge, on the cut side of it, can be the other edge.
+        ok = np.isfinite(other) & (sign * (other - pos) > 3.0)
+        if np.count_nonzero(ok) >= max(5, 0.3 * len(rows)):
+            # Texture alone gives steps scattered across the window; an edge lines them up.
+            fit = _robust_line(np.column_stack([rows[ok], other[ok]]))
+            if (
+                fit is not None
+                and fit[3] <= 2.0 * self.straight_tol_px
+                and np.count_nonzero(fit[0]) >= max(5, 0.3 * len(rows))
+            ):
+                return False
+        self._prior = dataclasses.replace(
+            prior, tracks=(got, None) if sign > 0 else (None, got)
+        )
+        return True
+
+    def _moved(
+        self, bgr: NDArray[np.uint8], prior: _Prior, lo: Track, hi: Track
+    ) -> tuple[Track | None, Track | None]:
+        """The previous frame's edges ``lo`` and ``hi`` moved to where they are in this
+        image: each searched widely on every :data:`_SEARCH_EVERY`-th scan line (both in one
+        refine), the offsets fitted as a linear function of the scan-line coordinate (image
+        motion moves a line by a shift and a small turn), robustly. None for an edge that too
+        few scan lines show."""
+        # Every few scan lines, but at least about eight per edge.
+        e_lo = max(1, min(_SEARCH_EVERY, len(lo[0]) // 8))
+        e_hi = max(1, min(_SEARCH_EVERY, len(hi[0]) // 8))
+        sub_lo = (lo[0][::e_lo], lo[1][::e_lo])
+        sub_hi = (hi[0][::e_hi], hi[1][::e_hi])
+        n_lo = len(sub_lo[0])
+        rising = np.concatenate([np.ones(n_lo), -np.ones(len(sub_hi[0]))])
+        found = _refine(bgr, prior.vertical, prior.weights,
+                        np.concatenate([sub_lo[0], sub_hi[0]]),
+                        np.concatenate([sub_lo[1], sub_hi[1]]), rising,
+                        _HALF_WINDOW_SEARCH_PX if prior.motion is None else _HALF_WINDOW_MOVING_PX)
+        return (_shifted(lo, sub_lo, found[:n_lo]), _shifted(hi, sub_hi, found[n_lo:]))
+
+    def _track_edge(
+        self,
+        bgr: NDArray[np.uint8],
+        prior: _Prior,
+        track: Track,
+        sign: float,
+        min_valid: float,
+        half_window_px: int,
+    ) -> Track | None:
+        """Refine one boundary near coarse positions ``track`` (scan-line coordinates and
+        positions across them, full-resolution px), follow it past its ends, clean it.
+
+        ``sign`` is +1 for the pipe's low-side edge (the intensity rises across it), -1 for
+        the high side. None when fewer than ``min_valid`` of the samples (or fewer than five)
+        show a clear step.
+        """
+        rows, coarse = track
+        if len(rows) < 5:
+            return None
+        ref, noise = _refine_core(
+            bgr, prior.vertical, prior.weights, rows, coarse, sign, half_window_px
+        )
+        return self._finish_edge(bgr, prior, rows, ref, noise, sign, min_valid)
+
+    def _finish_edge(
+        self,
+        bgr: NDArray[np.uint8],
+        prior: _Prior,
+        rows: Points,
+        ref: Points,
+        noise: float,
+        sign: float,
+        min_valid: float,
+    ) -> Track | None:
+        """:meth:`_track_edge` after the refine: ``ref`` the refined positions on ``rows``
+        (NaN: no clear step), ``noise`` the refine's gradient noise."""
+        found = _valid(rows, ref, min_valid)
+        if found is None:
+            return None
+        return self._finish_edges(bgr, prior, [(found[0], found[1], sign)], noise)[0]
+
+    def _finish_edges(
+        self,
+        bgr: NDArray[np.uint8],
+        prior: _Prior,
+        edges: list[tuple[Points, Points, float]],
+        noise: float,
+    ) -> list[Track | None]:
+        """Edges' valid samples (rows sorted, positions, rising) followed past their ends
+        (:func:`_extend`, all in the same refines) and cleaned; None for an edge left with
+        fewer than five samples."""
+        h, w = bgr.shape[:2]
+        span, across = (h, w) if prior.vertical else (w, h)
+        out: list[Track | None] = []
+        for r, p in _extend(bgr, prior, edges, noise, self.step_px, span):
+            # A sample next to the border along the scan line is where the pipe leaves the
+            # image.
+            keep = (p > 1.5) & (p < across - 2.5)
+            r, p = _clean(r[keep], p[keep])
+            out.append((r, p) if len(r) >= 5 else None)
+        return out
 
     def _edges(
         self,
         bgr: NDArray[np.uint8],
         prior: _Prior,
-        rows_full: Points,
-        lo_full: Points,
-        hi_full: Points,
+        lo_track: Track,
+        hi_track: Track,
         min_valid: float = _MIN_VALID,
         half_window_px: int = _HALF_WINDOW_NEAR_PX,
+        previous: _Prior | None = None,
+        min_fit_quality: float = 0.0,
     ) -> Detection | None:
         """Refine both boundaries near coarse positions, fit them, score the detection.
 
-        ``rows_full`` are scan-line coordinates and ``lo_full``/``hi_full`` the coarse
-        boundary positions across them (columns when ``prior.vertical``, else rows), full
-        resolution, searched within ``half_window_px`` of them. A detection whose boundaries
-        have fewer than ``min_valid`` of their samples on a clear step is none. On success,
-        it becomes the next frame's prior.
+        ``lo_track``/``hi_track`` are scan-line coordinates and the coarse boundary positions
+        across them (columns when ``prior.vertical``, else rows), full resolution, searched
+        within ``half_window_px`` of them. A detection where either boundary has fewer than
+        ``min_valid`` of its samples on a clear step is none, and so is one whose line-fit
+        quality (1 - the sum of both edges' RMS residuals / 4 px) is below
+        ``min_fit_quality`` (frame to frame: edges that came out much more ragged than the
+        last frame's were followed onto something else). On success, it becomes the next
+        frame's prior, with the edges' motion since ``previous``.
         """
-        h, w = bgr.shape[:2]
-        if len(rows_full) < 5:
+        n_lo, n_hi = len(lo_track[0]), len(hi_track[0])
+        if min(n_lo, n_hi) < 5:
             return None
-        lo_ref = _refine(bgr, prior.vertical, prior.weights, rows_full, lo_full, 1.0,
-                         half_window_px)
-        hi_ref = _refine(bgr, prior.vertical, prior.weights, rows_full, hi_full, -1.0,
-                         half_window_px)
-        n_rows = len(rows_full)
-        if min(np.count_nonzero(np.isfinite(lo_ref)), np.count_nonzero(np.isfinite(hi_ref))) < (
-            min_valid * n_rows
-        ):
+        # Both edges in one refine (its fixed cost is most of its cost at these sizes).
+        ref, noise = _refine_core(
+            bgr, prior.vertical, prior.weights,
+            np.concatenate([lo_track[0], hi_track[0]]),
+            np.concatenate([lo_track[1], hi_track[1]]),
+            np.concatenate([np.ones(n_lo), -np.ones(n_hi)]), half_window_px,
+        )
+        lo_found = _valid(lo_track[0], ref[:n_lo], min_valid)
+        if lo_found is None:
             return None
-        left = np.column_stack([lo_ref, rows_full])
-        right = np.column_stack([hi_ref, rows_full])
-        if not prior.vertical:
-            left, right = left[:, ::-1], right[:, ::-1]
-        left = _drop_border(left[np.isfinite(lo_ref)], w, h)
-        right = _drop_border(right[np.isfinite(hi_ref)], w, h)
-        if len(left) < 5 or len(right) < 5:
+        hi_found = _valid(hi_track[0], ref[n_lo:], min_valid)
+        if hi_found is None:
             return None
+        lo, hi = self._finish_edges(
+            bgr, prior, [(*lo_found, 1.0), (*hi_found, -1.0)], noise
+        )
+        if lo is None or hi is None:
+            return None
+        if prior.vertical:
+            left = np.column_stack([lo[1], lo[0]])
+            right = np.column_stack([hi[1], hi[0]])
+        else:
+            left = np.column_stack([lo[0], lo[1]])
+            right = np.column_stack([hi[0], hi[1]])
         # Both edges' samples undistorted in one call, their end points distorted in one.
         work = self._to_work(np.concatenate([left, right]))
         f0 = self._fit(left, work[: len(left)])
@@ -263,16 +527,23 @@ class PipetrackDetector(Detector):
         ends = np.concatenate([f0[1], f1[1]])
         if self.camera is not None:
             ends = self.camera.normalized_to_pixels(ends / self.camera.fx)
-        e0 = _edge_line(f0[0], ends[0:2], f0[3])
-        e1 = _edge_line(f1[0], ends[2:4], f1[3])
+        e0 = _edge_line(f0[0], ends[0:2], f0[3], left)
+        e1 = _edge_line(f1[0], ends[2:4], f1[3], right)
         r0, r1 = f0[2], f1[2]
         centre = _centre(e0, e1)
         # Confidence: straight, well-sampled edges of a blob far outside the floor's texture.
-        fit_quality = float(np.clip(1.0 - (r0 + r1) / 4.0, 0.0, 1.0))
+        fit_quality = min(max(1.0 - (r0 + r1) / 4.0, 0.0), 1.0)
         confidence = fit_quality * prior.contrast
-        if confidence < self.min_confidence:
+        if confidence < self.min_confidence or fit_quality < min_fit_quality:
             return None
-        self._prior = dataclasses.replace(prior, edges=(e0, e1))
+        motion = None
+        if previous is not None and previous.tracks is not None:
+            old_lo, old_hi = previous.tracks
+            if old_lo is not None and old_hi is not None:
+                motion = (_motion(old_lo, lo), _motion(old_hi, hi))
+        self._prior = dataclasses.replace(
+            prior, tracks=(lo, hi), motion=motion, fit_quality=fit_quality
+        )
         return Detection((e0, e1), centre, confidence)
 
     def _design(self, width_px: int, height_px: int) -> NDArray[np.float64]:
@@ -305,6 +576,7 @@ class PipetrackDetector(Detector):
         points, work = points[order], work[order]
         best: tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64], float] | None
         best = None
+        tried = []
         for fraction in _NEAR_FRACTIONS:
             n = max(5, int(round(fraction * len(points))))
             fit = _robust_line(work[:n])
@@ -314,19 +586,77 @@ class PipetrackDetector(Detector):
             best = (np.concatenate([inliers, np.zeros(len(points) - n, dtype=bool)]), p, d, rms)
             if rms <= self.straight_tol_px and np.count_nonzero(inliers) >= 0.8 * len(inliers):
                 break
+            tried.append(best)
+        else:
+            # No fraction is straight enough: not a bend but a ragged edge (a faint far stub,
+            # a pipe end's cap among the nearest samples): the fit with the most inliers of
+            # those nearly straight, else the nearest.
+            near_straight = [f for f in tried if f[3] <= 2.0 * self.straight_tol_px]
+            if near_straight:
+                best = max(near_straight, key=lambda f: int(np.count_nonzero(f[0])))
         if best is None:
             return None
         inliers, p, d, rms = best
         kept_work = work[inliers]
         kept_norm = None if self.camera is None else kept_work / self.camera.fx
         s = (kept_work - p) @ d
-        ends = np.vstack([p + s.min() * d, p + s.max() * d])
+        ends = p + np.array([[float(s.min())], [float(s.max())]]) * d
         return points[inliers], ends, rms, kept_norm
 
 
-def _edge_line(kept: Points, ends_px: Points, kept_norm: Points | None) -> EdgeLine:
+def _edge_line(
+    kept: Points, ends_px: Points, kept_norm: Points | None, seen_px: Points
+) -> EdgeLine:
     a, b = ends_px
-    return EdgeLine(kept, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), kept_norm)
+    return EdgeLine(
+        kept, (float(a[0]), float(a[1])), (float(b[0]), float(b[1])), kept_norm, seen_px
+    )
+
+
+def _line_fit(x: Points, y: Points) -> tuple[float, float, float]:
+    """Least-squares line y = y_mean + slope (x - x_mean) through points (n >= 1):
+    (x_mean, y_mean, slope), slope 0 when all x are equal."""
+    n = len(x)
+    x_mean, y_mean = float(x.sum()) / n, float(y.sum()) / n
+    dx = x - x_mean
+    var = float(dx @ dx)
+    return x_mean, y_mean, (float(dx @ (y - y_mean)) / var if var > 0.0 else 0.0)
+
+
+def _motion(old: Track, new: Track) -> tuple[float, float]:
+    """How an edge moved between two frames: the offset of ``new`` from ``old`` across the
+    scan lines as ``a + b * row`` (px), fitted robustly over the scan lines both cover;
+    (0, 0) when they share too few."""
+    r, p = new
+    inside = (r >= old[0][0]) & (r <= old[0][-1])
+    if np.count_nonzero(inside) < 5:
+        return 0.0, 0.0
+    r = r[inside]
+    off = p[inside] - np.interp(r, old[0], old[1])
+    near = np.abs(off - float(_median(off))) <= 3.0
+    if np.count_nonzero(near) < 5:
+        return 0.0, 0.0
+    r_mean, off_mean, b = _line_fit(r[near], off[near])
+    return off_mean - b * r_mean, b
+
+
+def _shifted(track: Track, sub: Track, found: Points) -> Track | None:
+    """``track`` (scan-line coordinates, predicted positions) moved by the offsets between
+    ``found`` and the predictions ``sub`` on a subset of its scan lines: a robust linear fit
+    of the offset along the edge. None when too few scan lines found the edge."""
+    rows, pred = track
+    sub_r, sub_p = sub
+    off = found - sub_p
+    ok = np.isfinite(off)
+    if np.count_nonzero(ok) < max(4, 0.5 * len(sub_r)):
+        return None
+    r_ok, off_ok = sub_r[ok], off[ok]
+    med = float(_median(off_ok))
+    near = np.abs(off_ok - med) <= 3.0
+    if np.count_nonzero(near) < max(4, 0.4 * len(sub_r)):
+        return None
+    r_mean, o_mean, slope = _line_fit(r_ok[near], off_ok[near])
+    return rows, pred + o_mean + slope * (rows - r_mean)
 
 
 #: Fractions of the edge samples, nearest first, tried in turn when a pipe bends in view.
@@ -350,7 +680,7 @@ def _robust_line(
         if m < 5:
             return None
         xs, ys = x[inliers], y[inliers]
-        p = np.array([xs.mean(), ys.mean()])
+        p = np.array([float(xs.sum()) / m, float(ys.sum()) / m])
         dx, dy = xs - p[0], ys - p[1]
         # Total least squares: the principal axis of the scatter matrix, in closed form
         # (the right singular vector an SVD of the centred points gives, up to sign).
@@ -485,6 +815,11 @@ _CHI2_3_99 = 11.34
 _SUM3 = np.ones((1, 3), dtype=np.float64)
 #: A pipe pixel is at least this many floor standard deviations from the floor.
 _MIN_SIGMA = 4.0
+#: The contrast score rises from 0 at the segmentation level to 1 this many floor standard
+#: deviations above it (the separation of the blob's mean colour from the floor's; turbid
+#: water's pipe sits at ~6, scoring ~0.4: a 2 sigma span lets its detections through, but at
+#: 400 x 300 in turbid water also wrong ones, 6.7 % FP).
+_CONTRAST_SPAN_SIGMA = 4.0
 #: Distances are scaled to 8 bits up to this many standard deviations for Otsu.
 _D_CLIP = 32.0
 
@@ -506,7 +841,7 @@ def _refine(
     weights: NDArray[np.float64],
     rows: Points,
     coarse: Points,
-    rising: float,
+    rising: float | NDArray[np.float64],
     half_window: int = _HALF_WINDOW_FULL_PX,
 ) -> Points:
     """Subpixel boundary near each coarse one: the strongest step of the right sign.
@@ -522,39 +857,204 @@ def _refine(
     (the pipe's left edge), -1 where it decreases. The peak is refined with a parabola through
     the three gradient samples around it. Samples without a clear step are NaN.
     """
+    return _refine_core(img, vertical, weights, rows, coarse, rising, half_window)[0]
+
+
+def _refine_core(
+    img: NDArray[np.uint8],
+    vertical: bool,
+    weights: NDArray[np.float64],
+    rows: Points,
+    coarse: Points,
+    rising: float | NDArray[np.float64],
+    half_window: int,
+    noise: float | None = None,
+    clear: float = 3.0,
+    half_lines: int = 1,
+    slope: float | NDArray[np.float64] = 0.0,
+) -> tuple[Points, float]:
+    """:func:`_refine`, and the gradient noise level it judged "clear" against (the median
+    over the scan lines of each window's median absolute gradient). A step is clear when it
+    exceeds ``clear`` times the window's noise, or with ``noise`` given, ``clear`` times that:
+    a window only a few pixels wide around a known edge has no floor of its own to measure
+    the noise on. The profile is the sum over ``2 half_lines + 1`` neighbouring scan lines,
+    the window on scan line ``j`` lines away shifted by ``slope * j`` (the edge's course, so
+    that a faint edge is averaged along itself). ``rising`` and ``slope`` may differ per scan
+    line (both edges of a pipe refined in one call: the fixed cost of the call is most of its
+    cost)."""
     H, W = img.shape[:2]
     h, w = (H, W) if vertical else (W, H)  # scan lines x positions along them
-    r = np.clip(np.round(rows).astype(np.intp), 1, h - 2)
+    # (np.minimum/np.maximum: np.clip's dispatch costs several times more at these sizes.)
+    r = np.minimum(np.maximum(np.round(rows).astype(np.intp), half_lines), h - 1 - half_lines)
     c0 = np.round(coarse).astype(np.intp)
     offsets = np.arange(-half_window - 2, half_window + 3)
-    cols = np.clip(c0[:, None] + offsets[None, :], 0, w - 1)
-    # Flat pixel indices of the window on the scan line and its two neighbours, gathered in
-    # one take (fancy indexing with two index arrays, three times, cost several times more).
-    if vertical:
-        flat = r[:, None] * W + cols
-        step = W
-    else:
-        flat = cols * W + r[:, None]
-        step = 1
-    idx = np.stack([flat - step, flat, flat + step])  # (3, n, m)
+    lines = np.arange(-half_lines, half_lines + 1)
+    slopes = np.broadcast_to(np.asarray(slope, dtype=np.float64), (len(c0),))
+    shift = np.round(lines[:, None] * slopes[None, :]).astype(np.intp)  # (lines, n)
+    # Flat pixel indices of the window on the scan line and its neighbours, gathered in one
+    # take (fancy indexing with two index arrays, once per line, cost several times more).
+    cols = c0[None, :, None] + shift[:, :, None] + offsets[None, None, :]
+    cols = np.minimum(np.maximum(cols, 0), w - 1)
+    line = r[None, :, None] + lines[:, None, None]
+    idx = line * W + cols if vertical else cols * W + line  # (lines, n, m)
     patch = img.reshape(-1, img.shape[2]).take(idx.reshape(-1), axis=0).astype(np.float32)
     prof = (patch @ weights.astype(np.float32)).reshape(idx.shape).sum(axis=0)
-    # [1 2 1] / 4 along the row, then the central difference: g[u] = I[u + 1] - I[u - 1].
-    sm = 0.25 * prof[:, :-2] + 0.5 * prof[:, 1:-1] + 0.25 * prof[:, 2:]
-    g = rising * (sm[:, 2:] - sm[:, :-2])
+    cols = cols[half_lines]
+    # [1 2 1] / 4 along the row, then the central difference g[u] = I[u + 1] - I[u - 1]: in
+    # one, the kernel [-1 -2 0 2 1] / 4.
+    g = (prof[:, 4:] - prof[:, :-4]) + 2.0 * (prof[:, 3:-1] - prof[:, 1:-3])
+    g *= np.asarray(rising, dtype=np.float32).reshape(-1, 1) * 0.25
     cols = cols[:, 2:-2]
     k = np.arange(len(rows))
-    idx_max = np.clip(np.argmax(g, axis=1), 1, g.shape[1] - 2)
+    idx_max = np.minimum(np.maximum(np.argmax(g, axis=1), 1), g.shape[1] - 2)
     g0, gm, gp = g[k, idx_max], g[k, idx_max - 1], g[k, idx_max + 1]
     denom = gm - 2.0 * g0 + gp
-    with np.errstate(divide="ignore", invalid="ignore"):
-        offset = np.where(denom < 0.0, 0.5 * (gm - gp) / denom, 0.0)
+    # A peak (denom < 0) gets the parabola's vertex, anything else no offset.
+    offset = 0.5 * (gm - gp) / np.minimum(denom, -1e-12)
+    offset[denom >= 0.0] = 0.0
     # OpenCV/ROS convention: the centre of pixel u has coordinate u.
-    out = np.asarray(cols[k, idx_max] + np.clip(offset, -0.5, 0.5), dtype=np.float64)
-    noise = _median(np.abs(g).T) + 1e-6
-    out[g0 < 3.0 * noise] = np.nan
+    out = cols[k, idx_max] + np.minimum(np.maximum(offset, -0.5), 0.5).astype(np.float64)
+    if noise is None:
+        row_noise = _median(np.abs(g).T) + 1e-6
+        level = float(_median(row_noise)) if len(rows) else 0.0
+        out[g0 < clear * row_noise] = np.nan
+    else:
+        level = noise
+        out[g0 < clear * noise] = np.nan
     out[(c0 < 0) | (c0 >= w)] = np.nan
+    return out, level
+
+
+def _extend(
+    img: NDArray[np.uint8],
+    prior: _Prior,
+    edges: list[tuple[Points, Points, float]],
+    noise: float,
+    step_px: int,
+    span_px: int,
+) -> list[Track]:
+    """Follow edges past both ends of their samples: ``edges`` are (rows sorted, positions,
+    rising), full-resolution px; returns each edge's samples with the extensions.
+
+    The segmentation loses a pipe's far end where it is only a few pixels wide, and the
+    previous frame's edges cover only their own extent: from each end, the next
+    :data:`_EXTEND_CHUNK` scan lines (every ``step_px``, up to the image border) are searched
+    near the line through the last few samples, and the leading samples within tolerance of
+    it are kept (a single miss is skipped, two in a row end the edge), until the edge ends or
+    the border is reached. Local extrapolation follows a bend. All ends still being followed
+    are searched in one refine per step. ``noise`` is the gradient noise of the edges' first
+    refine (:func:`_refine_core`).
+    """
+    h, w = img.shape[:2]
+    across = w if prior.vertical else h
+    lo_row, hi_row = 1.0, float(span_px - 2)
+    # One state per end: [edge, direction, fit rows, fit positions, found rows, found pos].
+    ends: list[list[Any]] = []
+    for i, (rows, pos, _) in enumerate(edges):
+        if len(rows) < 2:
+            continue
+        for direction in (-1.0, 1.0):
+            end_r = rows if direction < 0 else rows[::-1]
+            end_p = pos if direction < 0 else pos[::-1]
+            ends.append([i, direction, end_r[:_EXTEND_FIT_SAMPLES],
+                         end_p[:_EXTEND_FIT_SAMPLES], [], []])
+    active = list(range(len(ends)))
+    for _ in range(64):
+        batch = []
+        for j in active:
+            i, direction, fit_r, fit_p = ends[j][:4]
+            border = lo_row if direction < 0 else hi_row
+            last = float(fit_r[0])
+            nxt = last + direction * step_px * np.arange(1.0, _EXTEND_CHUNK + 1.0)
+            inside = (nxt >= lo_row) & (nxt <= hi_row)
+            at_border = not bool(inside.all())
+            nxt = nxt[inside]
+            if at_border and last != border and (len(nxt) == 0 or nxt[-1] != border):
+                nxt = np.append(nxt, border)
+            if len(nxt) == 0:
+                continue
+            # The line through the last samples (least squares; the nearest sample alone
+            # when they all share one scan line).
+            r_mean, p_mean, slope = _line_fit(fit_r, fit_p)
+            pred = p_mean + slope * (nxt - r_mean)
+            if pred[0] < 0.0 or pred[0] > across - 1.0:
+                continue
+            batch.append((j, nxt, pred, slope, last, at_border))
+        if not batch:
+            break
+        ref, _ = _refine_core(
+            img, prior.vertical, prior.weights,
+            np.concatenate([b[1] for b in batch]),
+            np.concatenate([b[2] for b in batch]),
+            np.concatenate([np.full(len(b[1]), edges[ends[b[0]][0]][2]) for b in batch]),
+            _EXTEND_HALF_WINDOW_PX, noise * _EXTEND_NOISE_SCALE, _EXTEND_CLEAR,
+            _EXTEND_HALF_LINES, np.concatenate([np.full(len(b[1]), b[3]) for b in batch]),
+        )
+        active = []
+        k = 0
+        for j, nxt, pred, _, last, at_border in batch:
+            got = ref[k : k + len(nxt)]
+            k += len(nxt)
+            tol = _EXTEND_TOL_PX + _EXTEND_TOL_PER_PX * np.abs(nxt - last)
+            good = np.abs(got - pred) <= tol  # NaN compares False
+            bad = ~good
+            two = np.flatnonzero(bad[:-1] & bad[1:])
+            cut = int(two[0]) if len(two) else len(good)
+            take = good[:cut]
+            if not take.any():
+                continue
+            new_r, new_p = nxt[:cut][take], got[:cut][take]
+            end = ends[j]
+            end[4].append(new_r)
+            end[5].append(new_p)
+            # The next prediction: from the newest samples, nearest the unexplored part.
+            end[2] = np.concatenate([new_r[::-1], end[2]])[:_EXTEND_FIT_SAMPLES]
+            end[3] = np.concatenate([new_p[::-1], end[3]])[:_EXTEND_FIT_SAMPLES]
+            if cut == len(good) and not at_border:
+                active.append(j)
+        if not active:
+            break
+    out: list[Track] = []
+    for i, (rows, pos, _) in enumerate(edges):
+        parts_r, parts_p = [rows], [pos]
+        for end in ends:
+            if end[0] != i or not end[4]:
+                continue
+            r_ext, p_ext = np.concatenate(end[4]), np.concatenate(end[5])
+            if end[1] < 0:
+                parts_r.insert(0, r_ext[::-1])
+                parts_p.insert(0, p_ext[::-1])
+            else:
+                parts_r.append(r_ext)
+                parts_p.append(p_ext)
+        out.append((np.concatenate(parts_r), np.concatenate(parts_p)) if len(parts_r) > 1
+                   else (rows, pos))
     return out
+
+
+def _valid(rows: Points, ref: Points, min_valid: float) -> Track | None:
+    """The refined samples with a clear step (finite ``ref``), sorted by scan line; None when
+    fewer than five, or fewer than ``min_valid`` of ``rows``."""
+    ok = np.isfinite(ref)
+    if int(np.count_nonzero(ok)) < max(5, min_valid * len(rows)):
+        return None
+    r, p = rows[ok], ref[ok]
+    order = np.argsort(r, kind="stable")
+    return r[order], p[order]
+
+
+def _clean(rows: Points, pos: Points) -> Track:
+    """An edge's samples without the isolated ones off its course: a sample further than
+    :data:`_POLYLINE_TOL_PX` from the median of itself and its two neighbours on each side
+    (a speck of marine snow on the edge, a step on the floor next to it)."""
+    n = len(rows)
+    if n < 5:
+        return rows, pos
+    padded = np.concatenate([pos[:1], pos[:1], pos, pos[-1:], pos[-1:]])
+    windows = np.stack([padded[i : i + n] for i in range(5)])
+    med = np.partition(windows, 2, axis=0)[2]
+    keep = np.abs(pos - med) <= _POLYLINE_TOL_PX
+    return rows[keep], pos[keep]
 
 
 def _median(a: NDArray[Any]) -> Any:
@@ -566,21 +1066,15 @@ def _median(a: NDArray[Any]) -> Any:
     return float(m) if np.ndim(m) == 0 else m
 
 
-def _drop_border(points: Points, w: int, h: int) -> Points:
-    """Boundary points on the image border are where the blob is cut, not pipe edges."""
-    u, v = points[:, 0], points[:, 1]
-    keep = (u > 3.0) & (u < w - 4.0) & (v > 3.0) & (v < h - 4.0)
-    return points[keep]
-
-
 def _centre(a: EdgeLine, b: EdgeLine) -> EdgeLine:
     """The image midline between two edges (for display and pixel metrics)."""
-    pa0, pa1 = np.array(a.p0_px), np.array(a.p1_px)
-    pb0, pb1 = np.array(b.p0_px), np.array(b.p1_px)
-    if np.linalg.norm(pa0 - pb0) + np.linalg.norm(pa1 - pb1) > np.linalg.norm(
-        pa0 - pb1
-    ) + np.linalg.norm(pa1 - pb0):
-        pb0, pb1 = pb1, pb0
-    c0, c1 = 0.5 * (pa0 + pb0), 0.5 * (pa1 + pb1)
-    pts = np.vstack([c0, c1])
-    return EdgeLine(pts, (float(c0[0]), float(c0[1])), (float(c1[0]), float(c1[1])))
+    (a0u, a0v), (a1u, a1v) = a.p0_px, a.p1_px
+    (b0u, b0v), (b1u, b1v) = b.p0_px, b.p1_px
+    # Pair each end of one edge with the nearer end of the other.
+    if math.hypot(a0u - b0u, a0v - b0v) + math.hypot(a1u - b1u, a1v - b1v) > math.hypot(
+        a0u - b1u, a0v - b1v
+    ) + math.hypot(a1u - b0u, a1v - b0v):
+        (b0u, b0v), (b1u, b1v) = (b1u, b1v), (b0u, b0v)
+    c0 = (0.5 * (a0u + b0u), 0.5 * (a0v + b0v))
+    c1 = (0.5 * (a1u + b1u), 0.5 * (a1v + b1v))
+    return EdgeLine(np.array([c0, c1]), c0, c1)
