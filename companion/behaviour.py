@@ -22,7 +22,10 @@ States and what each commands (the follower, :mod:`companion.follower`, carries 
     ``TRACK`` below ``riser_slope_deg - 2``). The MPC then climbs and descends with the
     axis (its slope feed-forward) at the speed along the axis, and the clearance floor is
     raised so that the hull passes the buoyancy modules (``riser_module_clearance_m`` above
-    the riser's top).
+    the riser's top). From then on (also in ``TRACK`` over a riser's flatter stretches,
+    ``ACQUIRE`` and ``REACQUIRE``) :attr:`Decision.riser` is set: the follower takes the
+    standoff from the echo sounders as well as the cameras (:mod:`guidance.standoff`), so it
+    holds it over the buoyancy modules, where the cameras lose the riser.
 ``REACQUIRE``
     The track was lost (no accepted localization for the tracker's ``lost_after_s``). The
     MPC coasts along the last estimate of the axis, carried with the vehicle's own motion,
@@ -120,6 +123,9 @@ class Decision:
     :ivar min_height_extra_m: MPC behaviours: raise the clearance floor by this (riser
         modules).
     :ivar waypoint_ne_m: SEARCH: the corner of the zigzag being flown to.
+    :ivar riser: MPC behaviours: the target is a riser (RISER-FOLLOW, or ACQUIRE and
+        REACQUIRE once a riser has been followed): the follower then takes the standoff from
+        the range sensors as well (:mod:`guidance.standoff`).
     """
 
     behaviour: Behaviour
@@ -128,6 +134,7 @@ class Decision:
     cross_track_offset_m: float = 0.0
     min_height_extra_m: float = 0.0
     waypoint_ne_m: tuple[float, float] | None = None
+    riser: bool = False
 
 
 @dataclass(slots=True)
@@ -287,7 +294,8 @@ class BehaviourMachine:
             elif inp.t_s - m.acquire_ok_since_s >= cfg.acquire_confirm_s:
                 to = Behaviour.RISER_FOLLOW if self._riser(inp, entering=True) else Behaviour.TRACK
                 return self._go(inp, to, f"on the pipe for {cfg.acquire_confirm_s:.1f} s")
-            return Decision(Behaviour.ACQUIRE, speed_mps=cfg.acquire_speed_mps)
+            return Decision(Behaviour.ACQUIRE, speed_mps=cfg.acquire_speed_mps,
+                            riser=self._riser_known())  # fmt: skip
         if state in (Behaviour.TRACK, Behaviour.RISER_FOLLOW):
             if inp.track == "lost":
                 return self._go(inp, Behaviour.REACQUIRE, "track lost")
@@ -312,7 +320,8 @@ class BehaviourMachine:
             # (the dead-reckoned axis is straight, the riser curves and sways), but never
             # sweep across it in the water column next to the modules.
             return Decision(Behaviour.REACQUIRE, speed_mps=cfg.acquire_speed_mps,
-                            min_height_extra_m=cfg.riser_module_clearance_m)  # fmt: skip
+                            min_height_extra_m=cfg.riser_module_clearance_m,
+                            riser=True)  # fmt: skip
         offset = 0.0
         if coasted > cfg.reacquire_coast_m:
             sweep = Sweep((0.0, 0.0), 0.0, cfg.reacquire_leg_m, cfg.reacquire_widen_m,
@@ -324,7 +333,14 @@ class BehaviourMachine:
     # -- helpers ------------------------------------------------------------------------
     def _follow(self, state: Behaviour) -> Decision:
         extra = self.config.riser_module_clearance_m if state is Behaviour.RISER_FOLLOW else 0.0
-        return Decision(state, speed_mps=self.mission_speed_mps, min_height_extra_m=extra)
+        # A riser's flatter stretches (its hog bend) are followed in TRACK, still a riser.
+        riser = state is Behaviour.RISER_FOLLOW or self._riser_known()
+        return Decision(state, speed_mps=self.mission_speed_mps, min_height_extra_m=extra,
+                        riser=riser)  # fmt: skip
+
+    def _riser_known(self) -> bool:
+        """The target is (or was last) a riser."""
+        return self._m.riser_seen or self.config.target == "riser"
 
     def _riser(self, inp: BehaviourInputs, *, entering: bool) -> bool:
         target = self.config.target
@@ -400,8 +416,14 @@ class BehaviourMachine:
             d = self._search(inp)
             return Decision(to, transition, d.speed_mps, waypoint_ne_m=d.waypoint_ne_m)
         if to is Behaviour.ACQUIRE:
-            return Decision(to, transition, self.config.acquire_speed_mps)
+            return Decision(to, transition, self.config.acquire_speed_mps,
+                            riser=self._riser_known())  # fmt: skip
         if to is Behaviour.REACQUIRE:
+            if self._riser_known():
+                return Decision(to, transition, self.config.acquire_speed_mps,
+                                min_height_extra_m=self.config.riser_module_clearance_m,
+                                riser=True)  # fmt: skip
             return Decision(to, transition, self.mission_speed_mps)
         d = self._follow(to)
-        return Decision(to, transition, d.speed_mps, min_height_extra_m=d.min_height_extra_m)
+        return Decision(to, transition, d.speed_mps, min_height_extra_m=d.min_height_extra_m,
+                        riser=d.riser)  # fmt: skip

@@ -26,6 +26,7 @@ from companion.behaviour import (
     Decision,
 )
 from companion.config import GuidanceConfig, ServiceConfig
+from companion.geometry.frames import R_level_body
 from companion.geometry.lines import DegenerateGeometryError, PipeLine
 from companion.geometry.rig import Rig
 from companion.localization import Localization, Localizer
@@ -33,6 +34,7 @@ from companion.perception import Detection, PipetrackDetector
 from companion.tracking import PipeTracker, TrackStatus, VehicleMotion
 from drivers.echosounder import RangeSample
 from guidance import MpcConfig, MpcReference, MpcResult, MpcWeights, PipeMpc, ReducedModel
+from guidance.standoff import RiserProfile, cone_range_m, cone_rays, depth_shift_for_range_m
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +77,42 @@ DRIFT_ERROR_CLIP = np.array([0.02, 0.02, 0.01, 0.02, 0.02, 0.02, 0.01])
 #: Behaviours in which the drift is estimated: steady following only (while converging the
 #: model mismatch of large transients is not a drift).
 DRIFT_BEHAVIOURS = frozenset({Behaviour.TRACK, Behaviour.RISER_FOLLOW})
+
+
+#: Standard deviations of the riser-top depth measurements (guidance.standoff): from the
+#: camera track (its height), the down echo sounder (range quantisation and footprint on a
+#: curved top) and the forward one (plus the grade's error over the distance ahead, per m).
+CAMERA_DEPTH_SIGMA_M = 0.05
+CAMERA_GRADE_SIGMA = 0.03
+DOWN_ECHO_SIGMA_M = 0.03
+FORWARD_ECHO_SIGMA_M = 0.05
+FORWARD_ECHO_SIGMA_PER_M = 0.03
+#: A forward return nearer than the followed target would be, were it this much higher than
+#: estimated (m), is an obstacle ahead; one at or beyond it is the target (a riser rising
+#: ahead, the seafloor its pipe lies on), which the height constraint already keeps clear.
+FORWARD_TARGET_TOLERANCE_M = 0.5
+#: The forward-looking sounder is taken at the reference point with its beam along body x
+#: (the rig has no mount for it; its few centimetres of offset are within its sigma).
+FORWARD_BEAM_BODY = np.array([1.0, 0.0, 0.0])
+#: Largest shift (m) of the riser's depth an echo may explain (search interval upper end).
+MAX_ECHO_SHIFT_M = 30.0
+#: Longer than this (s) after the cameras last tracked the riser, a down echo corrects its
+#: depth only when it comes from the riser below (ECHO_ON_RISER_*), and the forward one not
+#: at all: the coasted axis may have drifted off the swaying riser (0.05 m/s), and what the
+#: beams then hit beside it is no measure of its depth.
+ECHO_WINDOW_S = 10.0
+#: A down echo this much nearer (m; a buoyancy module's top) or farther than the estimated
+#: riser top still comes from the riser below: the vehicle is over it (the lateral hold).
+ECHO_ON_RISER_ABOVE_M = 0.6
+ECHO_ON_RISER_BELOW_M = 0.25
+#: Lateral hold over a riser while the cameras do not see it: after this long (s) without a
+#: down echo from the riser, the reference sweeps sideways about where the last one came
+#: from, at LATERAL_SWEEP_MPS, to corners LATERAL_SWEEP_STEP_M further out each leg, up to
+#: LATERAL_SWEEP_MAX_M; the next echo from the riser fixes the reference there.
+LATERAL_MISS_S = 1.0
+LATERAL_SWEEP_MPS = 0.25
+LATERAL_SWEEP_STEP_M = 0.25
+LATERAL_SWEEP_MAX_M = 1.2
 
 
 def build_mpc(g: GuidanceConfig) -> PipeMpc:
@@ -196,6 +234,19 @@ class PipeFollower:
         self._retry_at_s = -math.inf
         self._confirmed = False  # a heartbeat has shown us armed and in GUIDED
         self.events: list[tuple[float, str]] = []
+        # The riser's top under the vehicle from cameras and echo sounders (RISER-FOLLOW).
+        self.profile = RiserProfile()
+        self._profile_t_s: float | None = None
+        self._depth_dr_m = 0.0  # integrated vertical velocity when there is no depth
+        self._forward_is_target = False
+        self._camera_t_s = -math.inf
+        self._echo_on_riser = False
+        # Lateral hold: the cross-track (about the coasted axis) of the last echo from the
+        # riser, when it came, and the reference offset flown now.
+        self._lateral_hit_m: float | None = None
+        self._lateral_hit_t_s = 0.0
+        self.lateral_offset_m = 0.0
+        self._lateral_side = 1.0
 
     # -- inputs ------------------------------------------------------------------------------
     def on_range(self, sample: RangeSample) -> None:
@@ -217,11 +268,171 @@ class PipeFollower:
 
     def _forward_room_m(self, t_s: float) -> float:
         """How far the vehicle may still advance: the forward range less the minimum clearance
-        ahead (inf without a fresh echo)."""
+        ahead (inf without a fresh echo, or when the echo comes from the followed target
+        itself: :meth:`_classify_forward`)."""
         s = self._last_forward
-        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5:
+        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5 or self._forward_is_target:
             return math.inf
         return max(0.0, s.range_m - self.config.guidance.min_forward_clearance_m)
+
+    def _fresh_forward_m(self, t_s: float) -> float | None:
+        s = self._last_forward
+        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5:
+            return None
+        return s.range_m
+
+    def _level_rotation(self, t_s: float) -> NDArray[np.float64]:
+        att = self.link.attitude_at(t_s)
+        if att is None:
+            return np.eye(3)
+        return np.asarray(R_level_body(att.roll_rad, att.pitch_rad), dtype=np.float64)
+
+    def _axis_for_ranges(
+        self,
+        line: PipeLine,
+        h_m: float,
+        grade: float | None,
+        *,
+        below_m: tuple[float, float] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The followed axis in the level frame for the range predictions: the tracked line's
+        horizontal course, through the point horizontally nearest the vehicle with its top
+        ``h_m`` below the reference point, at ``grade`` (dz per horizontal m; the tracked
+        slope if None). ``below_m``: (x, y) of a sounder the axis is put right under instead
+        (an echo from the riser below says it is there, whatever the coasted axis says)."""
+        y0, z0, _theta, _phi = line.params()
+        a = np.asarray(line.direction, dtype=np.float64)
+        ah = math.hypot(float(a[0]), float(a[1]))
+        s = -(y0 * float(a[1])) / (ah * ah)
+        point = np.array([s * float(a[0]), y0 + s * float(a[1]), h_m + self.rig.pipe_radius_m])
+        if below_m is not None:
+            point[:2] = below_m
+        if grade is not None:
+            a = np.array([float(a[0]), float(a[1]), grade * ah])
+        return point, a / float(np.linalg.norm(a))
+
+    def _classify_forward(self, t_s: float, x: NDArray[np.float64] | None) -> None:
+        """Is the forward return the followed target (a riser rising ahead, the seafloor its
+        pipe lies on) or an obstacle? The target would return no nearer than the tracked axis
+        raised by FORWARD_TARGET_TOLERANCE_M."""
+        self._forward_is_target = False
+        r = self._fresh_forward_m(t_s)
+        line = self.tracker.line
+        if r is None or x is None or line is None:
+            return
+        grade = self.profile.grade if self.profile.initialized else None
+        h = self.profile.depth_m - self._vehicle_depth_m() if self.profile.initialized else x[1]
+        point, axis = self._axis_for_ranges(line, float(h), grade)
+        rays = cone_rays(self._level_rotation(t_s) @ FORWARD_BEAM_BODY, self._half_beam_rad())
+        raised = point - np.array([0.0, 0.0, FORWARD_TARGET_TOLERANCE_M])
+        self._forward_is_target = cone_range_m(
+            np.zeros(3), rays, raised, axis, self.rig.pipe_radius_m
+        ) <= r
+
+    def _half_beam_rad(self) -> float:
+        return 0.5 * math.radians(self.rig.echosounder_beamwidth_deg)
+
+    def _vehicle_depth_m(self) -> float:
+        """The vehicle's depth (m): the autopilot's local position, else integrated."""
+        lp = self.link.local_position
+        return lp.down_m if lp is not None else self._depth_dr_m
+
+    def _lateral_hold(self, t_s: float, d_m: float) -> None:
+        """Keep over the riser by its down echoes while the cameras do not see it.
+
+        The coasted axis stays where the cameras last saw the riser, which sways: the
+        reference is held where the last down echo from the riser (or a module) came from,
+        and when none has come for LATERAL_MISS_S, it sweeps sideways about that place, first
+        toward the side the riser was last found moving to, until one does (``d_m``: the
+        cross-track about the coasted axis).
+        """
+        if self.tracker.status(t_s) is TrackStatus.TRACKING:
+            self._lateral_hit_m = None
+            self.lateral_offset_m = 0.0
+            return
+        if self._lateral_hit_m is None:
+            # Just lost: where the cameras last had it.
+            self._lateral_hit_m, self._lateral_hit_t_s = 0.0, t_s
+        if self._echo_on_riser:
+            if t_s - self._lateral_hit_t_s > LATERAL_MISS_S:
+                # Found again after a sweep: the riser has moved that way since.
+                self._lateral_side = 1.0 if d_m >= self._lateral_hit_m else -1.0
+            self._lateral_hit_m, self._lateral_hit_t_s = d_m, t_s
+            self.lateral_offset_m = d_m
+            return
+        missed = t_s - self._lateral_hit_t_s - LATERAL_MISS_S
+        if missed > 0.0:
+            # First toward the side the riser was last found moving to.
+            self.lateral_offset_m = self._lateral_hit_m + self._lateral_side * sweep_offset_m(
+                LATERAL_SWEEP_MPS * missed, LATERAL_SWEEP_STEP_M, LATERAL_SWEEP_MAX_M
+            )
+
+    def _riser_height(
+        self, t_s: float, x: NDArray[np.float64], slope: float
+    ) -> tuple[float, float] | None:
+        """Height above the riser's top and its grade from :attr:`profile`, after this tick's
+        camera track and echoes (:mod:`guidance.standoff`); None before a first fix.
+
+        The camera's height and slope count only while it tracks. Down echoes from a
+        buoyancy module's top (nearer) and from the seafloor beside the riser are gated out
+        of the depth, though a module's top still tells that the riser is below
+        (:meth:`_lateral_hold`); the forward echo counts when it comes from the riser
+        rising ahead (:meth:`_classify_forward`). See ECHO_WINDOW_S.
+        """
+        depth = self._vehicle_depth_m()
+        prof = self.profile
+        last = self._profile_t_s
+        self._profile_t_s = t_s
+        if last is not None and t_s > last:
+            dt = t_s - last
+            along = float(x[3] * math.cos(x[2]) - x[4] * math.sin(x[2]))
+            prof.predict(along * dt, dt)
+        if self.tracker.status(t_s) is TrackStatus.TRACKING:
+            self._camera_t_s = t_s
+            prof.update_grade(slope, CAMERA_GRADE_SIGMA)
+            prof.update_depth(depth + float(x[1]), CAMERA_DEPTH_SIGMA_M)
+        line = self.tracker.line
+        if not prof.initialized or line is None:
+            return None
+        R = self._level_rotation(t_s)
+        half = self._half_beam_rad()
+        h_now = prof.depth_m - depth
+        echo = self._fresh_range_m(t_s)
+        mount = self.rig.echosounder
+        self._echo_on_riser = False
+        if echo is not None and mount is not None and h_now > 0.05:
+            origin = R @ mount.position
+            point, axis = self._axis_for_ranges(
+                line, h_now, prof.grade, below_m=(float(origin[0]), float(origin[1]))
+            )
+            shift = depth_shift_for_range_m(
+                echo, origin, cone_rays(R @ mount.axis_body, half), point, axis,
+                self.rig.pipe_radius_m, shift_min_m=0.05 - h_now, shift_max_m=MAX_ECHO_SHIFT_M,
+                tol_m=2e-3,
+            )  # fmt: skip
+            # Something on the riser below (its top, a module's nearer top), not the seafloor.
+            self._echo_on_riser = shift is not None and -ECHO_ON_RISER_ABOVE_M <= shift <= (
+                ECHO_ON_RISER_BELOW_M
+            )
+            if shift is not None and (
+                t_s - self._camera_t_s <= ECHO_WINDOW_S or self._echo_on_riser
+            ):
+                prof.update_depth(prof.depth_m + shift, DOWN_ECHO_SIGMA_M)
+        if t_s - self._camera_t_s > ECHO_WINDOW_S:
+            return prof.depth_m - depth, prof.grade
+        fwd = self._fresh_forward_m(t_s)
+        h_now = prof.depth_m - depth
+        if fwd is not None and self._forward_is_target and h_now > 0.05:
+            point, axis = self._axis_for_ranges(line, h_now, prof.grade, below_m=(0.0, 0.0))
+            shift = depth_shift_for_range_m(
+                fwd, np.zeros(3), cone_rays(R @ FORWARD_BEAM_BODY, half), point, axis,
+                self.rig.pipe_radius_m, shift_min_m=0.05 - h_now, shift_max_m=MAX_ECHO_SHIFT_M,
+                tol_m=2e-3,
+            )  # fmt: skip
+            if shift is not None:
+                sigma = FORWARD_ECHO_SIGMA_M + FORWARD_ECHO_SIGMA_PER_M * fwd
+                prof.update_depth(prof.depth_m + shift, sigma)
+        return prof.depth_m - depth, prof.grade
 
     def _fresh_range_m(self, t_s: float) -> float | None:
         s = self._last_range
@@ -371,6 +582,7 @@ class PipeFollower:
         yaw = att.yaw_rad if att is not None else None
         vel = self._velocity_level(yaw)
         self._travelled_m += math.hypot(float(vel[0]), float(vel[1])) * dt
+        self._depth_dr_m += float(vel[2]) * dt
         if yaw is not None:
             c, s = math.cos(yaw), math.sin(yaw)
             self._dr_position_ne += dt * np.array(
@@ -407,12 +619,25 @@ class PipeFollower:
             return None, None, np.zeros(4)
         slope = self.tan_slope()
         g = self.config.guidance
+        self._classify_forward(t_s, x)
+        if decision.riser:
+            fused = self._riser_height(t_s, x, slope)
+            if fused is not None:
+                # The standoff (and the grade) from the cameras and the echo sounders together.
+                x = x.copy()
+                x[1], slope = fused
+            self._lateral_hold(t_s, float(x[0]))
+        else:
+            self.profile.reset()
+            self._profile_t_s = None
+            self._lateral_hit_m = None
+            self.lateral_offset_m = 0.0
         if decision.behaviour in DRIFT_BEHAVIOURS:
             self._update_drift(x, slope)
         else:
             self._drift_prev = None
         x_mpc = x.copy()
-        x_mpc[0] -= decision.cross_track_offset_m
+        x_mpc[0] -= decision.cross_track_offset_m + self.lateral_offset_m
         ref = MpcReference(standoff_m=self.reference.standoff_m, speed_mps=decision.speed_mps)
         h_min = g.min_clearance_m + decision.min_height_extra_m
         echo = self._fresh_range_m(t_s)
@@ -558,6 +783,22 @@ class PipeFollower:
         self.events.append((t_s, f"{self.phase.value} -> {phase.value}: {cause}"))
         self.phase = phase
         self.link.send_statustext(f"pipetrack {phase.value}: {cause}"[:50])
+
+
+def sweep_offset_m(path_m: float, step_m: float, max_m: float) -> float:
+    """A sideways search ``path_m`` metres along its way: out to ``+step_m``, across to
+    ``-2 step_m``, back to ``+3 step_m``..., each corner one ``step_m`` further out, up to
+    ``max_m`` (then between ``+-max_m``)."""
+    pos, k = 0.0, 1
+    left = max(0.0, path_m)
+    while True:
+        corner = (1.0 if k % 2 else -1.0) * min(max_m, k * step_m)
+        leg = abs(corner - pos)
+        if left <= leg:
+            return pos + math.copysign(left, corner - pos)
+        left -= leg
+        pos = corner
+        k += 1
 
 
 def pipe_errors(line: PipeLine, pipe_radius_m: float) -> tuple[float, float, float]:

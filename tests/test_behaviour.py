@@ -239,3 +239,22 @@ def test_reacquire_after_a_riser_coasts_slowly_without_sweeping() -> None:
     assert d.cross_track_offset_m == 0.0
     assert d.speed_mps == CFG.acquire_speed_mps
     assert d.min_height_extra_m == CFG.riser_module_clearance_m
+
+
+def test_riser_flag_marks_every_behaviour_once_a_riser_is_followed() -> None:
+    """Decision.riser: the follower takes the standoff from the echo sounders too."""
+    m = machine()
+    _tracking(m)
+    assert not m.step(inp(4.0, "tracking", ON_PIPE)).riser  # a seafloor pipe: cameras only
+    steep = math.tan(math.radians(20.0))
+    d = m.step(inp(5.0, "tracking", ON_PIPE, tan_slope=steep))
+    assert d.behaviour is Behaviour.RISER_FOLLOW and d.riser
+    # The riser's hog bend is flat: TRACK, but still the riser.
+    d = m.step(inp(6.0, "tracking", ON_PIPE, tan_slope=0.0))
+    assert d.behaviour is Behaviour.TRACK and d.riser
+    d = m.step(inp(9.0, "lost", ON_PIPE, travelled_m=3.0))
+    assert d.behaviour is Behaviour.REACQUIRE and d.riser
+    assert d.speed_mps == CFG.acquire_speed_mps
+    assert d.min_height_extra_m == CFG.riser_module_clearance_m
+    d = m.step(inp(10.0, "tracking", ON_PIPE, travelled_m=3.5))
+    assert d.behaviour is Behaviour.ACQUIRE and d.riser

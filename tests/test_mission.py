@@ -352,3 +352,58 @@ def test_identified_model_reproduces_the_step_responses():
         assert fitted.tau_s == pytest.approx(shipped.tau_s, rel=0.05), name
         assert fitted.gain == pytest.approx(shipped.gain, rel=0.05), name
         assert fitted.quadratic == pytest.approx(shipped.quadratic, rel=0.1), name
+
+
+def _riser_run(start_ne_m, start_depth_m, duration_s):
+    """The `riser` scenario from another start, followed as a riser from the start."""
+    scenario = load_scenario("riser")
+    scenario = dataclasses.replace(
+        scenario,
+        vehicle=dataclasses.replace(
+            scenario.vehicle, start_ne_m=start_ne_m, start_depth_m=start_depth_m
+        ),
+    )
+    config = load_service_config(None)
+    config = dataclasses.replace(
+        config,
+        guidance=dataclasses.replace(config.guidance, speed_mps=scenario.mission.speed_mps),
+        behaviour=dataclasses.replace(config.behaviour, target="riser"),
+    )
+    rig = load_rig(DEFAULT_RIG_PATH).with_pipe_diameter(scenario.riser.diameter_m)
+    run = run_lockstep(scenario, rig, config, duration_s=duration_s, seed=scenario.seed)
+    return run, summarize(run)
+
+
+def test_forward_echo_of_a_riser_rising_ahead_does_not_hold_the_climb_back():
+    """On the riser's steepest stretch (about 37 deg) the forward sounder's beam meets the
+    riser ~2 m ahead, closer than min_forward_clearance_m + the horizon's advance. It is the
+    followed riser, not an obstacle: the climb keeps the mission speed along its axis (with
+    the return taken as an obstacle it drops to about half)."""
+    # 1.5 m above the riser's top at north 120.7 m (its axis at 35.3 m depth there).
+    run, summary = _riser_run((120.7, 0.0), 33.65, 25.0)
+    assert summary["forward_echo_lines"] >= 240  # 10 Hz through the real Tritech parser
+    late = [t for t in run.ticks if t.t_s >= 10.0]
+    # Up the riser is toward decreasing arc length (SITL truth).
+    speed = (late[0].along_track_m - late[-1].along_track_m) / (late[-1].t_s - late[0].t_s)
+    assert speed == pytest.approx(0.3, abs=0.04)
+    assert summary["tracked_length_m"] >= 6.0
+    assert summary["collisions"] == 0
+    assert max(abs(t.standoff_error_m) for t in late) < 0.05
+
+
+def test_riser_standoff_is_held_over_the_buoyancy_modules_by_the_echo_sounders():
+    """From the hog bend over the buoyancy modules (arc 78-107 m): the modules fill the
+    cameras' view and the track is lost for most of the way; the standoff comes from the down
+    echo sounder (module tops gated out) and the lateral hold keeps the vehicle over the
+    swaying riser. Against SITL truth: no contact, standoff held within 10 cm RMS while the
+    cameras are blind."""
+    # Over the riser just before the modules, 1.5 m above its top (axis at ~22.5 m).
+    run, summary = _riser_run((97.0, 0.0), 20.8, 50.0)
+    blind = [t for t in run.ticks if t.phase == "reacquire"]
+    assert len(blind) >= 100  # the cameras did lose the riser over the modules
+    assert summary["collisions"] == 0 and summary["min_clearance_m"] > 0.4
+    rms = math.sqrt(sum(t.standoff_error_m**2 for t in blind) / len(blind))
+    assert rms < 0.10
+    assert summary["standoff_rms_m"] < 0.10
+    # It went on along the riser (down from the hog) rather than stopping over the modules.
+    assert summary["tracked_length_m"] >= 5.0

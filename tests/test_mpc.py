@@ -572,3 +572,82 @@ def test_solve_never_raises_and_command_is_always_safe(
     assert res.x_plan.shape == (21, 7)
     assert np.all(np.isfinite(res.u_cmd))
     assert np.all(np.abs(res.u_cmd) <= np.asarray(mpc.config.input_max))
+
+
+# -- guidance.standoff: the riser's standoff from the range sensors ------------------------
+
+
+def test_ray_cylinder_range_by_hand() -> None:
+    from guidance.standoff import cone_range_m, cone_rays, ray_cylinder_range_m
+
+    # A horizontal cylinder (radius 0.125) with its axis 1.625 m below: straight down 1.5 m.
+    assert ray_cylinder_range_m([0, 0, 0], [0, 0, 1], [0, 0, 1.625], [1, 0, 0], 0.125) == (
+        pytest.approx(1.5, abs=1e-12)
+    )
+    # 2 deg off the vertical across it: |t e - c| = R with c = (0, 0, 1.625) and
+    # e = (0, sin a, cos a) gives t^2 - 2 c cos(a) t + c^2 - R^2 = 0.
+    c, r, al = 1.625, 0.125, math.radians(2.0)
+    t = c * math.cos(al) - math.sqrt((c * math.cos(al)) ** 2 - c * c + r * r)
+    got = ray_cylinder_range_m([0, 0, 0], [0, math.sin(al), math.cos(al)], [0, 0, c], [1, 0, 0], r)
+    assert got == pytest.approx(t, abs=1e-12)
+    # 45 deg: it passes c / sqrt2 = 1.15 m from the axis, beyond the radius.
+    assert ray_cylinder_range_m([0, 0, 0], [0, 1, 1], [0, 0, c], [1, 0, 0], r) is None
+    assert ray_cylinder_range_m([0, 0, 0], [1, 0, 0], [0, 0, c], [1, 0, 0], r) is None
+    assert ray_cylinder_range_m([0, 0, 0], [0, 0, -1], [0, 0, c], [1, 0, 0], r) is None
+    # A riser rising ahead at 30 deg: the beam's lower edge (3 deg down) returns first. In the
+    # vertical plane, the top line z = c - r / cos30 - x tan30 meets the ray z = x tan3.
+    a = [math.cos(math.radians(30)), 0.0, -math.sin(math.radians(30))]
+    rays = cone_rays([1, 0, 0], math.radians(3.0))
+    t30, t3 = math.tan(math.radians(30)), math.tan(math.radians(3))
+    x = (c - r / math.cos(math.radians(30))) / (t30 + t3)
+    assert cone_range_m([0, 0, 0], rays, [0, 0, c], a, r) == pytest.approx(
+        x / math.cos(math.radians(3)), rel=1e-9
+    )
+
+
+def test_depth_shift_inverts_the_range() -> None:
+    from guidance.standoff import cone_range_m, cone_rays, depth_shift_for_range_m
+
+    rays = cone_rays([0, 0, 1], math.radians(3.0))
+    # Straight below, a range 0.1 m longer: the axis is 0.1 m deeper.
+    shift = depth_shift_for_range_m(1.6, [0, 0, 0], rays, [0, 0, 1.625], [1, 0, 0], 0.125,
+                                    shift_min_m=-1.45, shift_max_m=30.0, tol_m=1e-6)  # fmt: skip
+    assert shift == pytest.approx(0.1, abs=1e-5)
+    a = np.array([math.cos(0.5), 0.0, -math.sin(0.5)])
+    fwd = cone_rays([1, 0, 0], math.radians(3.0))
+    true_shift = -0.2
+    r = cone_range_m([0, 0, 0], fwd, [0, 0, 1.625 + true_shift], a, 0.125)
+    got = depth_shift_for_range_m(r, [0, 0, 0], fwd, [0, 0, 1.625], a, 0.125,
+                                  shift_min_m=-1.45, shift_max_m=30.0, tol_m=1e-6)  # fmt: skip
+    assert got == pytest.approx(true_shift, abs=1e-5)
+    # Nearer than the cylinder can be within the bounds: something else.
+    assert depth_shift_for_range_m(0.05, [0, 0, 0], rays, [0, 0, 1.625], [1, 0, 0], 0.125,
+                                   shift_min_m=-1.45, shift_max_m=30.0) is None  # fmt: skip
+
+
+def test_riser_profile_follows_a_bend_and_gates_out_module_tops() -> None:
+    """Synthetic riser top z(s) = z0 + s^2 / (2 * 30 m) (a sag bend of radius 30 m) under a
+    vehicle making 0.03 m per tick; echoes every tick, 40 % from module tops 0.325 m nearer,
+    with seeded 1 cm noise. The filter must stay within 8 cm of the bend (it lags the
+    steepening grade by a few cm) and reject the modules."""
+    from guidance.standoff import RiserProfile
+
+    rng = np.random.default_rng(5)
+    prof = RiserProfile()
+    z0, radius = 30.0, 30.0
+    prof.update_grade(0.0, 0.03)
+    prof.update_depth(z0, 0.05)
+    errors, modules = [], 0
+    for k in range(1, 400):
+        s = 0.03 * k
+        prof.predict(0.03, 0.1)
+        truth = z0 + s * s / (2 * radius)
+        module = (s % 3.0) < 1.2
+        modules += module
+        measured = truth - (0.325 if module else 0.0) + 0.01 * rng.standard_normal()
+        prof.update_depth(measured, 0.03)
+        errors.append(prof.depth_m - truth)
+    assert max(abs(e) for e in errors[50:]) < 0.08
+    assert float(np.sqrt(np.mean(np.square(errors[50:])))) < 0.05
+    assert prof.grade == pytest.approx(12.0 / radius, abs=0.05)  # dz/ds = s / R at s = 12 m
+    assert prof.rejected >= 0.9 * modules

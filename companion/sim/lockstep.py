@@ -39,6 +39,9 @@ VISIBLE_MIN_PX = 200
 TP_POSITION_M = 0.10
 TP_ANGLE_DEG = 3.0
 
+#: Phases in which the vehicle follows its target (the ``track`` summary's ticks).
+FOLLOW_PHASES = frozenset({"track", "riser-follow"})
+
 #: The keys `pipetrack sim --json` always prints (a contract: issue 2; more may follow them).
 SUMMARY_KEYS = (
     "scenario",
@@ -105,6 +108,7 @@ class MissionRun:
     pipe_top_depth_m: list[float] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
     echo_frames: int = 0
+    forward_echo_frames: int = 0
     echo_dropped: int = 0
     mpc_failures: int = 0
 
@@ -213,11 +217,12 @@ def _fly(
         heartbeat_period_s=1.0 / config.autopilot.heartbeat_rate_hz,
     )
     follower = PipeFollower(rig, config, link)
-    framer = TritechFramer(
-        no_echo=NoEchoPolicy(
-            kind=config.echosounder.no_echo, max_range_m=config.echosounder.max_range_m
-        )
+    no_echo = NoEchoPolicy(
+        kind=config.echosounder.no_echo, max_range_m=config.echosounder.max_range_m
     )
+    framer = TritechFramer(no_echo=no_echo)
+    # The forward-looking sounder (clearance ahead; a riser rising ahead) has its own line.
+    forward_framer = TritechFramer(no_echo=no_echo)
     run = MissionRun(scenario, seed, duration_s)
     pipe = sim.world.target(0.0)
     run.pipe_path_ne_m = [(float(p[0]), float(p[1])) for p in pipe.axis_ned_m]
@@ -243,6 +248,9 @@ def _fly(
         if out.echo_bytes:
             for sample in framer.data_received(out.echo_bytes, t):
                 follower.on_range(sample)
+        if out.forward_echo_bytes:
+            for sample in forward_framer.data_received(out.forward_echo_bytes, t):
+                follower.on_forward_range(sample)
         if out.frames:
             link.poll()
             result = follower.on_frames(t, {n: f.image for n, f in out.frames.items()})
@@ -287,6 +295,7 @@ def _fly(
         recorder.close()
     run.events = list(follower.events)
     run.echo_frames = framer.health.frames
+    run.forward_echo_frames = forward_framer.health.frames
     run.echo_dropped = framer.health.dropped_lines + framer.health.checksum_errors
     run.mpc_failures = follower.mpc.failures
     return run
@@ -309,10 +318,20 @@ def summarize(run: MissionRun) -> dict[str, object]:
         if c <= 0.0 and not in_contact:
             contacts += 1
         in_contact = c <= 0.0
+    # Distance along the target's axis (the truth's arc length: 3D, so a riser's climb counts)
+    # in the direction the vehicle follows it: up a riser from its touchdown that is toward
+    # decreasing arc length.
+    direction = 1.0
+    if len(ticks) >= 2 and ticks[-1].along_track_m < ticks[0].along_track_m:
+        direction = -1.0
     tracked = 0.0
     for a, b in zip(ticks[:-1], ticks[1:], strict=False):
         if a.tracking and b.tracking:
-            tracked += max(0.0, b.along_track_m - a.along_track_m)
+            tracked += max(0.0, direction * (b.along_track_m - a.along_track_m))
+    # The same errors over the ticks flown in TRACK or RISER-FOLLOW only (after the approach).
+    following = [t for t in ticks if t.phase in FOLLOW_PHASES]
+    ct_f = np.array([t.cross_track_m for t in following])
+    so_f = np.array([t.standoff_error_m for t in following])
     frames = run.frames
     visible = [f for f in frames if any(f.visible.values())]
     solve = np.array([t.mpc_solve_ms for t in ticks if t.mpc_solve_ms is not None])
@@ -350,4 +369,10 @@ def summarize(run: MissionRun) -> dict[str, object]:
         "echo_lines": run.echo_frames,
         "echo_dropped": run.echo_dropped,
         "events": [f"{t:.2f}s {e}" for t, e in run.events],
+        "track": {
+            "ticks": len(following),
+            "cross_track_rms_m": round(_rms(ct_f), 4) if len(ct_f) else None,
+            "standoff_rms_m": round(_rms(so_f), 4) if len(so_f) else None,
+        },
+        "forward_echo_lines": run.forward_echo_frames,
     }
