@@ -267,7 +267,7 @@ class PerceptionConfig:
 
     detector: Literal["pipetrack"] = setting(
         "pipetrack",
-        doc="Pipe detector backend (pipetrack = Otsu/erosion/Sobel/Hough, as in seed 000).",
+        doc="Pipe detector backend (pipetrack: flat-fielded colour segmentation, subpixel edge refinement and frame-to-frame edge tracking; docs/perception.md).",
     )
     min_confidence: float = setting(
         0.5, doc="Detections below this confidence are discarded (0 .. 1).", min=0.0, max=1.0

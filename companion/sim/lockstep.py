@@ -133,11 +133,21 @@ def camera_specs(rig: Rig, rate_hz: float) -> list[SimCameraSpec]:
     return out
 
 
-def _truth_line(truth: Truth) -> PipeLine:
-    return PipeLine.make(truth.pipe_point_level_m, truth.pipe_direction_level)
+def _truth_at_x1(sim: Simulator, truth: Truth) -> PipeLine:
+    """The followed target's true axis where it crosses x = 1 m of level, with its tangent
+    there (seed 000's reference, as ``pipetrack eval`` scores; the nearest segment's line
+    would be the tangent under the vehicle, degrees off on a bend at x = 1 m)."""
+    from companion.evaluation.scenes import axis_at_x1_level
+
+    point, direction = axis_at_x1_level(
+        sim.world.target(truth.t_s), truth.position_ned_m, truth.rpy_rad[2]
+    )
+    return PipeLine.make(point, direction)
 
 
-def _score_frame(result: FrameResult, truth: Truth, visible: dict[str, bool]) -> FrameRecord:
+def _score_frame(
+    result: FrameResult, truth_line: PipeLine, visible: dict[str, bool]
+) -> FrameRecord:
     any_visible = any(visible.values())
     loc = result.localization
     err_pos: float | None = None
@@ -145,7 +155,7 @@ def _score_frame(result: FrameResult, truth: Truth, visible: dict[str, bool]) ->
     tp = fp = False
     if loc is not None:
         est = loc.line.summary_at(1.0)
-        ref = _truth_line(truth).summary_at(1.0)
+        ref = truth_line.summary_at(1.0)
         err_pos = math.hypot(est.y_m - ref.y_m, est.z_m - ref.z_m)
         err_ang = max(abs(est.theta_deg - ref.theta_deg), abs(est.phi_deg - ref.phi_deg))
         good = err_pos <= TP_POSITION_M and err_ang <= TP_ANGLE_DEG
@@ -256,7 +266,7 @@ def _fly(
             result = follower.on_frames(t, {n: f.image for n, f in out.frames.items()})
             visible = {n: f.truth.visible_px >= VISIBLE_MIN_PX for n, f in out.frames.items()}
             truth = truth_now(t)
-            run.frames.append(_score_frame(result, truth, visible))
+            run.frames.append(_score_frame(result, _truth_at_x1(sim, truth), visible))
             if recorder is not None:
                 recorder.write(truth, out.frames)
         if t + 1e-9 >= next_control:
