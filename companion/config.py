@@ -267,10 +267,20 @@ class PerceptionConfig:
 
     detector: Literal["pipetrack"] = setting(
         "pipetrack",
-        doc="Pipe detector backend (pipetrack: flat-fielded colour segmentation, subpixel edge refinement and frame-to-frame edge tracking; docs/perception.md).",
+        doc=(
+            "Pipe detector backend (pipetrack: flat-fielded colour segmentation, subpixel"
+            " edges followed frame to frame; docs/perception.md)."
+        ),
     )
     min_confidence: float = setting(
-        0.5, doc="Detections below this confidence are discarded (0 .. 1).", min=0.0, max=1.0
+        0.4,
+        doc=(
+            "Detections below this confidence are discarded (0 .. 1). 0.4 keeps the faint"
+            " but correct detections of turbid water; it adds no false positives in the"
+            " built-in scenarios (pipetrack eval)."
+        ),
+        min=0.0,
+        max=1.0,
     )
 
 

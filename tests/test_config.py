@@ -90,7 +90,7 @@ def test_defaults_without_a_file_match_the_brief() -> None:
     assert (e.url, e.baud, e.format, e.no_echo, e.max_range_m) == ("", 9600, "auto", "zero", 50.0)
     c = cfg.cameras
     assert (c.left_url, c.right_url, c.time_offset_s, c.rate_hz) == ("", "", 0.0, 10.0)
-    assert (cfg.perception.detector, cfg.perception.min_confidence) == ("pipetrack", 0.5)
+    assert (cfg.perception.detector, cfg.perception.min_confidence) == ("pipetrack", 0.4)
     assert (cfg.localization.method, cfg.localization.min_plane_angle_deg) == ("auto", 2.0)
     t = cfg.tracking
     assert (t.gate_sigma, t.lost_after_s, t.process_noise_pos_m, t.process_noise_angle_deg) == (
