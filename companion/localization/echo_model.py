@@ -125,8 +125,8 @@ def solve_axis_depth(
 #: Root refinement: rounds of evenly spaced samples across the bracketing interval. Each round
 #: shrinks it by _REFINE_POINTS - 1 with one vectorised evaluation, where bisection would need
 #: one (equally costly: the cost is per call, not per depth) evaluation per halving; four
-#: rounds take a 3 cm grid step below 0.5 um, and the linear interpolation in the last
-#: interval below that.
+#: rounds take the scan's grid step (~8 cm with the default 32 depths) to ~1 um, and the
+#: linear interpolation in the last interval below that.
 _REFINE_POINTS = 17
 _REFINE_ROUNDS = 4
 

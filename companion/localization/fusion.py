@@ -174,8 +174,7 @@ class _Stacked:
     value: NDArray[np.float64]
     is_plane: NDArray[np.bool_]  # plane or tangent
     is_tangent: NDArray[np.bool_]
-    is_depth: NDArray[np.bool_]
-    is_level: NDArray[np.bool_]
+    is_depth: NDArray[np.bool_]  # the rest are level constraints
 
     @staticmethod
     def of(constraints: Sequence[AxisConstraint]) -> _Stacked:
@@ -195,7 +194,6 @@ class _Stacked:
             is_plane=np.array([k in ("plane", "tangent") for k in kinds], dtype=bool),
             is_tangent=np.array([k == "tangent" for k in kinds], dtype=bool),
             is_depth=np.array([k == "depth" for k in kinds], dtype=bool),
-            is_level=np.array([k == "level" for k in kinds], dtype=bool),
         )
 
 

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from companion.autopilot.link import AutopilotLink
 from companion.autopilot.transport import BytePipe, PipeMavfile
 from companion.config import ServiceConfig
+from companion.evaluation.scenes import axis_at_x1_level
 from companion.follower import FrameResult, PipeFollower
 from companion.geometry.lines import PipeLine
 from companion.geometry.rig import Rig
@@ -137,8 +138,6 @@ def _truth_at_x1(sim: Simulator, truth: Truth) -> PipeLine:
     """The followed target's true axis where it crosses x = 1 m of level, with its tangent
     there (seed 000's reference, as ``pipetrack eval`` scores; the nearest segment's line
     would be the tangent under the vehicle, degrees off on a bend at x = 1 m)."""
-    from companion.evaluation.scenes import axis_at_x1_level
-
     point, direction = axis_at_x1_level(
         sim.world.target(truth.t_s), truth.position_ned_m, truth.rpy_rad[2]
     )
