@@ -23,14 +23,29 @@ RAY_RIG = dataclasses.replace(RIG, echosounder_beamwidth_deg=0.0)
 
 def _silhouette_pixels(name: str, axis_level: PipeLine, radius: float, R_lb: np.ndarray):
     """Exact tangent points of the cylinder seen from a camera, projected with OpenCV."""
+    return _tube_silhouette_pixels(
+        name, lambda x: (axis_level.point_at_x(x), axis_level.direction), radius, R_lb
+    )
+
+
+def _tube_silhouette_pixels(
+    name: str, axis_at, radius: float, R_lb: np.ndarray, samples: int = 40
+):
+    """Exact silhouette of a tube of ``radius`` around a smooth axis, seen from a camera.
+
+    ``axis_at(x)`` gives the axis point at level x and its unit tangent there. Each circular
+    cross-section (in the plane normal to the tangent) touches the silhouette where the ray
+    from the camera centre c grazes it: at q + r (cos(b) u +- sin(b) e), u the unit
+    direction from q to c across the axis, e = t x u, cos(b) = r / |c - q| across the axis
+    (the surface normal of a tube at q + r u is u, so this is exact for a bent axis too).
+    """
     cam = RIG.cameras[name]
     c_level = R_lb @ cam.centre_body
-    a = axis_level.direction
     edges = []
     for sign in (+1, -1):
         pts = []
-        for x in np.linspace(1.0, 4.0, 40):
-            q = axis_level.point_at_x(x)
+        for x in np.linspace(1.0, 4.0, samples):
+            q, a = axis_at(x)
             w = c_level - q
             w_perp = w - (w @ a) * a
             d = np.linalg.norm(w_perp)
@@ -292,3 +307,162 @@ def test_fused_is_tighter_than_stereo_alone():
     fused_predicted, fused_empirical = _monte_carlo("fused")
     assert np.all(fused_predicted < stereo_predicted)
     assert np.all(fused_empirical < stereo_empirical)
+
+
+# -- a bent pipe ---------------------------------------------------------------------------
+def _sag_arc(y0: float, theta: float, z1: float, phi1: float, radius_m: float, sign: float):
+    """A sag bend: the axis on a vertical circle of ``radius_m`` (level frame) over the
+    heading ``theta``, through depth ``z1`` at x = 1 m with elevation ``phi1`` there, its
+    elevation turning down ahead (``sign`` -1, a riser rising away from its touchdown) or up
+    (+1). Returns ``axis_at(x) -> (point, unit tangent)``."""
+    ct = math.cos(theta)
+    # Horizontal distance along the heading h = x / cos(theta); the circle's centre in (h, z).
+    ch = 1.0 / ct + sign * radius_m * math.sin(phi1)
+    cz = z1 + sign * radius_m * math.cos(phi1)
+
+    def at(x: float):
+        root = math.sqrt(radius_m**2 - (x / ct - ch) ** 2)
+        dz_dh = sign * (x / ct - ch) / root
+        t = np.array([math.cos(theta), math.sin(theta), dz_dh])
+        return np.array([x, y0 + x * math.tan(theta), cz - sign * root]), t / np.linalg.norm(t)
+
+    return at
+
+
+def _lay_curve(y1: float, slope: float, kappa_per_m: float, z: float):
+    """A lay curve on a level seabed: y = y1 + slope (x - 1) + kappa (x - 1)^2 / 2."""
+
+    def at(x: float):
+        t = np.array([1.0, slope + kappa_per_m * (x - 1.0), 0.0])
+        u = x - 1.0
+        return np.array([x, y1 + slope * u + 0.5 * kappa_per_m * u * u, z]), t / np.linalg.norm(t)
+
+    return at
+
+
+def _truth_at_x1(axis_at) -> tuple[float, float, float, float]:
+    """(y_m, z_m, theta_deg, phi_deg) of the analytic axis at x = 1 m (its tangent there)."""
+    p, t = axis_at(1.0)
+    theta = math.degrees(math.atan2(t[1], t[0]))
+    return float(p[1]), float(p[2]), theta, math.degrees(math.atan2(t[2], math.hypot(t[0], t[1])))
+
+
+#: (axis, roll_deg, pitch_deg): bends of 25 m radius (the riser's sag bend turns its elevation
+#: by up to ~2.3 deg per metre) and a lay curve of the same curvature, under roll and pitch.
+BENDS = {
+    "sag-down": (_sag_arc(0.1, math.radians(3.0), 1.6, math.radians(-10.0), 25.0, -1.0), 4, -3),
+    "sag-up": (_sag_arc(-0.2, math.radians(-4.0), 1.7, math.radians(5.0), 25.0, +1.0), -8, 6),
+    "lay": (_lay_curve(0.15, math.tan(math.radians(4.0)), 0.04, 1.6), 10, -10),
+}
+
+
+def _bent_localize(name: str, cameras: tuple[str, ...], **kw):
+    axis_at, roll_deg, pitch_deg = BENDS[name]
+    roll, pitch = math.radians(roll_deg), math.radians(pitch_deg)
+    R_lb = R_level_body(roll, pitch)
+    dets = {
+        n: _tube_silhouette_pixels(n, axis_at, RIG.pipe_radius_m, R_lb, samples=120)
+        if n in cameras
+        else None
+        for n in ("left", "right")
+    }
+    loc = Localizer(RAY_RIG, **kw).localize(
+        dets, range_m=None, roll_rad=roll, pitch_rad=pitch, method="fused"
+    )
+    assert loc is not None
+    s = loc.at_x1
+    truth = _truth_at_x1(axis_at)
+    return np.array([s.y_m, s.z_m, s.theta_deg, s.phi_deg]) - np.array(truth), loc
+
+
+@pytest.mark.parametrize("name", list(BENDS))
+def test_fused_gives_the_tangent_of_a_bent_pipe_at_x1(name):
+    """Both cameras see 1-4 m of a bent pipe (its exact silhouette); the fused axis is its
+    tangent at x = 1 m, where a straight line through the seen stretch leans by degrees."""
+    err, loc = _bent_localize(name, ("left", "right"))
+    assert np.all(np.abs(err[:2]) < 0.015), err  # m
+    assert np.all(np.abs(err[2:]) < 0.15), err  # deg
+    straight, _ = _bent_localize(name, ("left", "right"), curvature_sigma_per_m=None)
+    assert np.max(np.abs(straight[2:])) > 1.0, straight
+    # The bent fit's covariance is finite and covers the tangent's error.
+    sd = np.sqrt(np.diag(loc.covariance_at_x1()))
+    assert np.all(np.isfinite(sd)) and np.all(np.abs(err) < 3.0 * sd)
+
+
+@pytest.mark.parametrize("camera", ["left", "right"])
+def test_one_camera_gives_the_tangent_of_a_sag_bend(camera):
+    """One camera and the known diameter (the riser's usual case when the other camera loses
+    it): the elevation is weaker (the distance comes from the edges' small angle), but the
+    bend is still read, several times closer than a straight line's lean."""
+    err, _ = _bent_localize("sag-down", (camera,))
+    straight, _ = _bent_localize("sag-down", (camera,), curvature_sigma_per_m=None)
+    assert np.all(np.abs(err[:2]) < 0.015), err
+    assert np.all(np.abs(err[2:]) < 0.35), err
+    assert abs(err[3]) < 0.2 * abs(straight[3]), (err, straight)
+
+
+def test_a_straight_pipe_keeps_the_straight_fit():
+    """No bend in view: the stretches' planes agree, and the fused axis is the straight fit
+    (the curvature would only add noise to the tangent extrapolated to x = 1 m)."""
+    truth = PipeLine.from_params(0.15, 1.8, math.radians(4.0), 0.0)
+    R_lb = R_level_body(math.radians(10.0), math.radians(-10.0))
+    dets = {
+        n: _tube_silhouette_pixels(
+            n, lambda x: (truth.point_at_x(x), truth.direction), RIG.pipe_radius_m, R_lb, 120
+        )
+        for n in ("left", "right")
+    }
+    kw = dict(range_m=None, roll_rad=math.radians(10.0), pitch_rad=math.radians(-10.0))
+    bent = Localizer(RAY_RIG).localize(dets, method="fused", **kw)
+    straight = Localizer(RAY_RIG, curvature_sigma_per_m=None).localize(dets, method="fused", **kw)
+    np.testing.assert_allclose(bent.covariance, straight.covariance, rtol=1e-9)
+    np.testing.assert_allclose(bent.line.params(), straight.line.params(), atol=1e-12)
+    with pytest.raises(ValueError, match="curvature_sigma_per_m"):
+        Localizer(RAY_RIG, curvature_sigma_per_m=-0.1)
+
+
+def _perturbed_stretches(det: Detection, rng: np.random.Generator, sigma_px: float) -> Detection:
+    """Each half of each edge (the localizer's two stretches, by sample count) moved across
+    the edge by independent normal offsets at its two ends, linearly in between: the
+    line-level noise the bent fit's covariance assumes for every stretch."""
+    edges = []
+    for e in det.edges:
+        pts = e.points_px.copy()
+        n = len(pts)
+        for lo, hi in ((0, n // 2), (n // 2, n)):
+            d = pts[hi - 1] - pts[lo]
+            normal = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+            s = np.linspace(0.0, 1.0, hi - lo)[:, None]
+            o0, o1 = rng.normal(0.0, sigma_px, 2)
+            pts[lo:hi] += ((1.0 - s) * o0 + s * o1) * normal
+        edges.append(EdgeLine(pts, tuple(pts[0]), tuple(pts[-1])))
+    return Detection((edges[0], edges[1]), det.centre, det.confidence)
+
+
+def test_bent_covariance_matches_monte_carlo_spread():
+    """The bent fit's propagated covariance against the spread of 200 noisy localizations of
+    the sag bend (seeded), with the noise its model states: each stretch's two ends off by
+    ``pixel_sigma`` (small, so that the bend stays significant in every sample)."""
+    axis_at, roll_deg, pitch_deg = BENDS["sag-down"]
+    roll, pitch = math.radians(roll_deg), math.radians(pitch_deg)
+    R_lb = R_level_body(roll, pitch)
+    clean = {
+        n: _tube_silhouette_pixels(n, axis_at, RIG.pipe_radius_m, R_lb, samples=120)
+        for n in ("left", "right")
+    }
+    sigma_px = 0.05
+    loc = Localizer(RAY_RIG, pixel_sigma_px=sigma_px, plane_floor_m=0.0)
+    kw = dict(range_m=None, roll_rad=roll, pitch_rad=pitch, method="fused")
+    ref = loc.localize(clean, **kw)
+    predicted = np.sqrt(np.diag(ref.covariance_at_x1()))
+    rng = np.random.default_rng(17)
+    samples = []
+    for _ in range(200):
+        got = loc.localize(
+            {n: _perturbed_stretches(d, rng, sigma_px) for n, d in clean.items()}, **kw
+        )
+        s = got.at_x1
+        samples.append([s.y_m, s.z_m, s.theta_deg, s.phi_deg])
+    empirical = np.std(np.array(samples), axis=0)
+    ratio = empirical / predicted
+    assert np.all((ratio > 0.75) & (ratio < 1.33)), (ratio, empirical, predicted)

@@ -23,7 +23,9 @@ by ``d`` times that angle, so each plane residual's standard deviation is
 angle is uncertain by ``sigma_rad / sqrt(2)``.
 
 The unknowns are the axis parameters ``(y0, z0, theta, phi)`` of
-:meth:`companion.geometry.lines.PipeLine.from_params` and, optionally, the radius. The
+:meth:`companion.geometry.lines.PipeLine.from_params` and, optionally, the radius and the
+axis' curvatures (a parabola in level x whose tangent at ``x_ref`` is that line: a bend seen
+over a few metres, with a zero-mean prior on each curvature). The
 solution is Gauss-Newton on the whitened residuals with an analytic Jacobian; the
 covariance is ``(J^T J)^-1`` at the solution (first-order propagation of the sensor
 noise), so it is the same formula for every method, and the chi-square of the whitened
@@ -67,6 +69,13 @@ class AxisConstraint:
     ``normal``/``offset_m`` define it and ``x_m`` is where along level x the axis point is
     taken; for depth, ``x_m`` and ``value`` (the axis z) apply; for level, ``value`` is the
     elevation angle (0). ``sigma`` is in metres (radians for level).
+
+    ``chord_half_m``: for a plane fitted to a stretch of a bent pipe's edge, half that
+    stretch's length along level x (m). The fitted plane follows the chord of the bend over
+    the stretch, not its tangent, so a curved fit compares it with the axis' chord: the
+    least-squares line of the parabola over the stretch, which at the stretch's ends lies
+    ``kappa * h^2 / 3`` inside the parabola (for samples uniform in x). Zero for a point
+    measurement (and it has no effect on a straight fit).
     """
 
     kind: str
@@ -75,6 +84,7 @@ class AxisConstraint:
     normal: Vec3 | None = None
     offset_m: float = 0.0
     value: float = 0.0
+    chord_half_m: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +94,8 @@ class AxisFit:
     :param covariance: 4x4 covariance of ``(y0_m, z0_m, theta_rad, phi_rad)`` (radius
         uncertainty marginalised in, when it was free).
     :param chi2: sum of squared whitened residuals; ``dof`` = residuals - unknowns.
+    :param curvature_per_m: ``(d2y/dx2, d2z/dx2)`` of a curved fit (1/m), zero for a line.
+    :param curvature_covariance: their 2x2 covariance (1/m^2), None for a line.
     """
 
     line: PipeLine
@@ -91,6 +103,8 @@ class AxisFit:
     covariance: NDArray[np.float64]
     chi2: float
     dof: int
+    curvature_per_m: tuple[float, float] = (0.0, 0.0)
+    curvature_covariance: NDArray[np.float64] | None = None
 
 
 def _stretch_x(line: PipeLine, centre_m: Vec3, rays: NDArray[np.float64]) -> tuple[float, float]:
@@ -164,17 +178,27 @@ def level_constraint(sigma_rad: float) -> AxisConstraint:
 
 @dataclass(frozen=True, slots=True)
 class _Stacked:
-    """The constraints as arrays (one row each), so that residuals and Jacobian are a few
-    vector operations instead of a Python loop per constraint per Gauss-Newton iteration."""
+    """The constraints as whitened coefficient arrays (one row each), so that residuals and
+    Jacobian are a few vector operations instead of a Python loop per constraint per
+    Gauss-Newton iteration.
+
+    Every kind is one linear form in the axis point ``(x, py, pz)`` at the row's ``x_m``, the
+    elevation ``phi`` and the radius, divided by the row's sigma::
+
+        r = wy * py + wz * pz + wl * phi - wt * radius + wc
+
+    plane: ``(ny, nz, 0, 0, nx x - offset)``; tangent: the same with ``wt = 1`` (the axis
+    runs one radius inside); depth: ``(0, 1, 0, 0, -z)``; level: ``(0, 0, 1, 0, -value)``
+    (all times ``1 / sigma``).
+    """
 
     x_m: NDArray[np.float64]
-    inv_sigma: NDArray[np.float64]
-    normal: NDArray[np.float64]  # (n, 3), zero rows for depth and level
-    offset_m: NDArray[np.float64]
-    value: NDArray[np.float64]
-    is_plane: NDArray[np.bool_]  # plane or tangent
-    is_tangent: NDArray[np.bool_]
-    is_depth: NDArray[np.bool_]  # the rest are level constraints
+    chord_shift: NDArray[np.float64]  # h^2 / 3 of each row's stretch, m^2
+    wy: NDArray[np.float64]
+    wz: NDArray[np.float64]
+    wl: NDArray[np.float64]
+    wt: NDArray[np.float64]
+    wc: NDArray[np.float64]
 
     @staticmethod
     def of(constraints: Sequence[AxisConstraint]) -> _Stacked:
@@ -183,17 +207,26 @@ class _Stacked:
         if unknown:
             raise ValueError(f"unknown constraint kind(s): {', '.join(sorted(unknown))}")
         zero = np.zeros(3)
+        x = np.array([c.x_m for c in constraints], dtype=np.float64)
+        inv_sigma = 1.0 / np.array([c.sigma for c in constraints], dtype=np.float64)
+        normal = np.array(
+            [zero if c.normal is None else c.normal for c in constraints], dtype=np.float64
+        ).reshape(-1, 3)
+        offset = np.array([c.offset_m for c in constraints], dtype=np.float64)
+        value = np.array([c.value for c in constraints], dtype=np.float64)
+        plane = np.array([k in ("plane", "tangent") for k in kinds], dtype=bool)
+        depth = np.array([k == "depth" for k in kinds], dtype=np.float64)
+        level = np.array([k == "level" for k in kinds], dtype=np.float64)
+        tangent = np.array([k == "tangent" for k in kinds], dtype=np.float64)
+        chord = np.array([c.chord_half_m for c in constraints], dtype=np.float64)
         return _Stacked(
-            x_m=np.array([c.x_m for c in constraints], dtype=np.float64),
-            inv_sigma=1.0 / np.array([c.sigma for c in constraints], dtype=np.float64),
-            normal=np.array(
-                [zero if c.normal is None else c.normal for c in constraints], dtype=np.float64
-            ).reshape(-1, 3),
-            offset_m=np.array([c.offset_m for c in constraints], dtype=np.float64),
-            value=np.array([c.value for c in constraints], dtype=np.float64),
-            is_plane=np.array([k in ("plane", "tangent") for k in kinds], dtype=bool),
-            is_tangent=np.array([k == "tangent" for k in kinds], dtype=bool),
-            is_depth=np.array([k == "depth" for k in kinds], dtype=bool),
+            x_m=x,
+            chord_shift=chord * chord / 3.0,
+            wy=np.where(plane, normal[:, 1], 0.0) * inv_sigma,
+            wz=np.where(plane, normal[:, 2], depth) * inv_sigma,
+            wl=level * inv_sigma,
+            wt=tangent * inv_sigma,
+            wc=np.where(plane, normal[:, 0] * x - offset, -value) * inv_sigma,
         )
 
 
@@ -202,44 +235,69 @@ def _residuals(
     stacked: _Stacked,
     radius_prior: tuple[float, float] | None,
     fixed_radius_m: float,
+    layout: _Layout,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Whitened residuals and their Jacobian by ``params`` ((y0, z0, theta, phi[, radius]));
-    tangent planes use ``fixed_radius_m`` when the radius is not among the parameters."""
+    """Whitened residuals and their Jacobian by ``params`` ((y0, z0, theta, phi), then the
+    radius and the two curvatures when they are free, as ``layout`` places them); tangent
+    planes use ``fixed_radius_m`` when the radius is not among the parameters."""
     y0, z0, theta, phi = (float(v) for v in params[:4])
-    n_par = len(params)
     c = stacked
     x = c.x_m
     ct, tt = math.cos(theta), math.tan(theta)
     cp, tp = math.cos(phi), math.tan(phi)
-    # The axis point at level x, (x, y0 + x tan(theta), z0 + x tan(phi) / cos(theta)), and
-    # the derivatives of its y and z by (y0, z0, theta, phi).
+    # The axis point at level x, (x, y0 + x tan(theta), z0 + x tan(phi) / cos(theta)).
     py = y0 + x * tt
     pz = z0 + x * (tp / ct)
-    zeros = np.zeros_like(x)
-    ones = np.ones_like(x)
-    dpy = np.column_stack([ones, zeros, x / (ct * ct), zeros])
-    dpz = np.column_stack([zeros, ones, x * (tp * tt / ct), x / (cp * cp * ct)])
-    nx, ny, nz = c.normal[:, 0], c.normal[:, 1], c.normal[:, 2]
-    radius = float(params[4]) if n_par > 4 else fixed_radius_m
-    dist = nx * x + ny * py + nz * pz - c.offset_m - np.where(c.is_tangent, radius, 0.0)
-    r_lin = np.where(c.is_plane, dist, np.where(c.is_depth, pz - c.value, phi - c.value))
-    j_lin = np.where(
-        c.is_plane[:, None],
-        ny[:, None] * dpy + nz[:, None] * dpz,
-        np.where(c.is_depth[:, None], dpz, np.array([0.0, 0.0, 0.0, 1.0])),
-    )
-    rows = len(x) + (1 if radius_prior is not None else 0)
-    r = np.zeros(rows)
-    jac = np.zeros((rows, n_par))
-    r[: len(x)] = r_lin * c.inv_sigma
-    jac[: len(x), :4] = j_lin * c.inv_sigma[:, None]
-    if n_par > 4:
-        jac[: len(x), 4] = np.where(c.is_tangent, -c.inv_sigma, 0.0)
+    if layout.curvature is not None:
+        # The bent axis: the tangent line at x_ref plus half the curvatures (second
+        # derivatives of y and z by level x) times the squared distance from x_ref, so that
+        # (y0, z0, theta, phi) stay the tangent line there; a stretch's plane sees its chord
+        # (AxisConstraint.chord_half_m).
+        k = layout.curvature
+        bend = 0.5 * (x - layout.tangent_x_m) ** 2 - c.chord_shift
+        py = py + float(params[k]) * bend
+        pz = pz + float(params[k + 1]) * bend
+    radius = float(params[layout.radius]) if layout.radius is not None else fixed_radius_m
+    n_meas = len(x)
+    n_prior = (1 if radius_prior is not None else 0) + (2 if layout.curvature is not None else 0)
+    r = np.empty(n_meas + n_prior)
+    jac = np.zeros((n_meas + n_prior, len(params)))
+    r[:n_meas] = c.wy * py + c.wz * pz + c.wl * phi - c.wt * radius + c.wc
+    # d(py)/d(y0, theta) = (1, x / cos^2 theta); d(pz)/d(z0, theta, phi) =
+    # (1, x tan(phi) tan(theta) / cos(theta), x / (cos^2 phi cos theta)).
+    jac[:n_meas, 0] = c.wy
+    jac[:n_meas, 1] = c.wz
+    jac[:n_meas, 2] = x * (c.wy / (ct * ct) + c.wz * (tp * tt / ct))
+    jac[:n_meas, 3] = x * c.wz / (cp * cp * ct) + c.wl
+    row = n_meas
+    if layout.radius is not None:
+        jac[:n_meas, layout.radius] = -c.wt
     if radius_prior is not None:
+        assert layout.radius is not None
         r0, sigma_r = radius_prior
-        r[-1] = (radius - r0) / sigma_r
-        jac[-1, 4] = 1.0 / sigma_r
+        r[row] = (radius - r0) / sigma_r
+        jac[row, layout.radius] = 1.0 / sigma_r
+        row += 1
+    if layout.curvature is not None:
+        k = layout.curvature
+        jac[:n_meas, k] = c.wy * bend
+        jac[:n_meas, k + 1] = c.wz * bend
+        # Zero-mean prior on each curvature: a straight axis unless the views say otherwise.
+        inv_k = 1.0 / layout.curvature_sigma_per_m
+        r[row : row + 2] = params[k : k + 2] * inv_k
+        jac[row, k] = inv_k
+        jac[row + 1, k + 1] = inv_k
     return r, jac
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """Where the optional unknowns sit in the parameter vector (None: not an unknown)."""
+
+    radius: int | None
+    curvature: int | None
+    curvature_sigma_per_m: float
+    tangent_x_m: float
 
 
 def fit_axis(
@@ -250,6 +308,9 @@ def fit_axis(
     radius_sigma_m: float | None = None,
     iterations: int = 10,
     huber_k: float | None = None,
+    curvature_sigma_per_m: float | None = None,
+    tangent_x_m: float = 1.0,
+    initial_curvature_per_m: tuple[float, float] = (0.0, 0.0),
 ) -> AxisFit:
     """Gauss-Newton least squares of the axis over ``constraints``, from ``initial``.
 
@@ -259,24 +320,47 @@ def fit_axis(
         a constraint whose whitened residual exceeds ``k`` is down-weighted by ``k / |r|``,
         so one bad measurement (an echo off a rock) bends the axis less. The covariance
         then uses the final weights.
+    :param curvature_sigma_per_m: with a value, the axis is a parabola in level x, not a
+        line: two more unknowns, the curvatures ``d2y/dx2`` and ``d2z/dx2`` (1/m), each
+        with a zero-mean prior of this standard deviation, and the fitted line is the
+        parabola's tangent at ``tangent_x_m`` (a sag bend or a lay curve seen over a few
+        metres then does not bias the angle there toward the mean direction of the seen
+        stretch). The covariance is the tangent line's, with the curvatures marginalised in.
+    :param tangent_x_m: where (level x, m) the curved axis' tangent is reported.
+    :param initial_curvature_per_m: the curvatures to start from (with ``initial`` as the
+        tangent line at ``tangent_x_m``), 1/m.
     :raises DegenerateGeometryError: when the constraints do not determine the axis (a
         singular normal matrix) or the solution turns perpendicular to level x.
     """
     free_radius = radius_sigma_m is not None
-    try:
-        start = initial.params()
-    except DegenerateGeometryError:
-        raise
-    params = np.array([*start, radius_m] if free_radius else list(start), dtype=np.float64)
+    curved = curvature_sigma_per_m is not None
+    if curved and not (curvature_sigma_per_m is not None and curvature_sigma_per_m > 0.0):
+        raise ValueError(f"curvature_sigma_per_m must be > 0, got {curvature_sigma_per_m!r}")
+    layout = _Layout(
+        radius=4 if free_radius else None,
+        curvature=(5 if free_radius else 4) if curved else None,
+        curvature_sigma_per_m=float(curvature_sigma_per_m) if curved else 1.0,  # type: ignore[arg-type]
+        tangent_x_m=tangent_x_m,
+    )
+    start = initial.params()
+    params = np.array(
+        [
+            *start,
+            *([radius_m] if free_radius else []),
+            *(initial_curvature_per_m if curved else []),
+        ],
+        dtype=np.float64,
+    )
     prior = (radius_m, float(radius_sigma_m)) if radius_sigma_m is not None else None
     stacked = _Stacked.of(constraints)
-    weights = np.ones(len(constraints) + (1 if prior is not None else 0))
+    rows = len(constraints) + (1 if prior is not None else 0) + (2 if curved else 0)
+    weights = np.ones(rows)
     for _ in range(iterations):
-        r, jac = _residuals(params, stacked, prior, radius_m)
+        r, jac = _residuals(params, stacked, prior, radius_m, layout)
         if huber_k is not None:
             weights = np.sqrt(np.minimum(1.0, huber_k / np.maximum(np.abs(r), 1e-12)))
             r, jac = r * weights, jac * weights[:, None]
-        # The normal equations (4 or 5 unknowns): a fraction of lstsq's SVD cost per step. A
+        # The normal equations (4 to 7 unknowns): a fraction of lstsq's SVD cost per step. A
         # poorly conditioned system is caught by the singular values after the loop.
         try:
             step = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
@@ -289,7 +373,7 @@ def fit_axis(
             raise DegenerateGeometryError("fitted axis turned perpendicular to level x")
         if float(np.max(np.abs(step[:4]))) < 1e-9:
             break
-    r, jac = _residuals(params, stacked, prior, radius_m)
+    r, jac = _residuals(params, stacked, prior, radius_m, layout)
     r, jac = r * weights, jac * weights[:, None]
     normal = jac.T @ jac
     # Conditioning, not just invertibility: a near-singular normal matrix is a degenerate view.
@@ -298,10 +382,13 @@ def fit_axis(
         raise DegenerateGeometryError("the constraints do not determine the axis")
     cov_full = np.asarray(np.linalg.inv(normal), dtype=np.float64)
     line = PipeLine.from_params(*(float(v) for v in params[:4]))
+    k = layout.curvature
     return AxisFit(
         line=line,
         radius_m=float(params[4]) if free_radius else radius_m,
         covariance=cov_full[:4, :4],
         chi2=float(r @ r),
         dof=len(r) - len(params),
+        curvature_per_m=(0.0, 0.0) if k is None else (float(params[k]), float(params[k + 1])),
+        curvature_covariance=None if k is None else cov_full[k : k + 2, k : k + 2].copy(),
     )

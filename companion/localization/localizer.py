@@ -9,7 +9,14 @@ Every method intersects planes (DESIGN.md, "The geometry in one idea"):
     coming from the raw echo range along the echo sounder's beam, rotated by roll and pitch;
 ``mono-diameter``
     one camera's two tangent (edge) planes: they meet in a line through the camera centre
-    parallel to the axis, and their half angle ``a`` gives the distance ``r / sin(a)``.
+    parallel to the axis, and their half angle ``a`` gives the distance ``r / sin(a)``;
+``fused``
+    every camera's tangent planes, the echo depth and the radius prior in one least squares
+    (:mod:`companion.localization.fusion`). Where the views show a bend (a riser's sag bend,
+    a lay curve), the axis is fitted as a parabola in level x from the planes of each edge's
+    two halves, and reported as its tangent at x = 1 m (:meth:`Localizer._bent_fit`): a
+    straight line through the 1.5-4 m the cameras see leans toward that stretch's mean
+    direction.
 
 Planes are built in body and rotated to level with ``R_level_body = Ry(pitch) Rx(roll)``.
 """
@@ -40,6 +47,7 @@ from companion.localization.echo_model import cone_rays, solve_axis_depth
 from companion.localization.fusion import (
     PLANE_FLOOR_M,
     AxisConstraint,
+    AxisFit,
     depth_constraint,
     fit_axis,
     level_constraint,
@@ -69,6 +77,33 @@ _FUSED_HUBER_K = 2.0
 #: A fused solution whose chi-square per degree of freedom exceeds this is inconsistent
 #: (e.g. the cameras saw different stretches of a bend, or the echo hit something else).
 _FUSED_MAX_CHI2_PER_DOF = 25.0
+
+#: Standard deviation of the zero-mean prior on the fused axis' curvatures d2y/dx2 and d2z/dx2,
+#: 1/m (None: always a straight axis). A weak prior: a riser's sag bend is ~0.04 /m (2.3 deg of
+#: elevation per metre); measured on the riser pass, 0.05 shrinks it to a 0.24 deg mean angle
+#: error, 0.1 to 0.07, 0.2 to 0.01.
+_CURVATURE_SIGMA_PER_M: float | None = 0.2
+#: The bent fit replaces the straight one when its curvatures' significance (squared, in
+#: their residual-scaled standard deviations; 2 degrees of freedom) reaches this. Measured:
+#: on straight pipes the 95th percentile is ~20, on the riser the 5th is ~25.
+_CURVATURE_MIN_Q = 25.0
+#: Gauss-Newton steps of each pass of the bent fit (each pass places its constraints along the
+#: previous pass' axis, the first along the converged straight fit's, and starts from it).
+_BENT_ITERATIONS = (1, 1)
+#: The chi-square per degree of freedom that scales the significance never drops below this
+#: (exact synthetic views would otherwise divide by zero).
+_MIN_CHI2_PER_DOF = 1e-6
+#: The bent fit is tried only when two consecutive stretch planes of an edge differ by at
+#: least this many plane sigmas (``pixel_sigma / f``). Measured: the largest such turn is
+#: under 2.4 sigma in 95 % of the frames on straight pipes, above 3.8 in 95 % on the riser.
+_BEND_SCREEN_SIGMAS = 3.0
+#: Stretches each edge is cut into for the bent fit.
+_EDGE_STRETCHES = 2
+#: An edge is cut only when each stretch keeps at least this many samples: a plane through a
+#: few samples turns with their noise.
+_MIN_STRETCH_SAMPLES = 15
+#: Where the bent axis' tangent is reported (level x, m): the Table 1 summary's x.
+_TANGENT_X_M = 1.0
 
 #: Where along the stereo axis (level x, m) its tangency to the edge planes is checked.
 _CHECK_X_M = (1.0, 3.0)
@@ -135,8 +170,14 @@ class Localizer:
         pixel_sigma_px: float = 0.7,
         tangent_tol_frac: float = 0.25,
         plane_floor_m: float = PLANE_FLOOR_M,
+        curvature_sigma_per_m: float | None = _CURVATURE_SIGMA_PER_M,
+        curvature_min_q: float = _CURVATURE_MIN_Q,
     ) -> None:
+        if curvature_sigma_per_m is not None and not curvature_sigma_per_m > 0.0:
+            raise ValueError(f"curvature_sigma_per_m must be > 0, got {curvature_sigma_per_m!r}")
         self.plane_floor_m = plane_floor_m
+        self.curvature_sigma_per_m = curvature_sigma_per_m
+        self.curvature_min_q = curvature_min_q
         self.rig = rig
         self.tangent_tol_frac = tangent_tol_frac
         self.min_plane_angle_deg = min_plane_angle_deg
@@ -151,11 +192,8 @@ class Localizer:
 
     # -- planes --------------------------------------------------------------------------
     def edge_plane_body(self, cam: MountedCamera, edge: EdgeLine) -> Plane:
-        if edge.points_norm is not None:
-            rays = cam.ray_body_normalized(edge.points_norm)
-        else:
-            rays = cam.ray_body(edge.points_px)
-        return plane_through_rays(rays, cam.centre_body)
+        """The plane through the camera centre and one detected edge, in body."""
+        return plane_through_rays(_edge_rays_body(cam, edge), cam.centre_body)
 
     def bisector_body(self, cam: MountedCamera, det: Detection) -> tuple[Plane, Plane, Plane]:
         """The bisector plane and both edge planes of one camera's detection, in body."""
@@ -252,7 +290,9 @@ class Localizer:
         cam = self.rig.cameras[name]
         det = detections[name]
         assert det is not None
-        bis, pa, pb = self.bisector_body(cam, det)
+        pa, pb, stretches = _edge_planes_body(cam, det)
+        mid = np.array([0.5 * (np.array(det.centre.p0_px) + np.array(det.centre.p1_px))])
+        bis = bisector_plane(pa, pb, cam.centre_body + cam.ray_body(mid)[0])
         ends = np.array([det.centre.p0_px, det.centre.p1_px], dtype=np.float64)
         rays = cam.ray_body(ends) @ R.T
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
@@ -265,8 +305,23 @@ class Localizer:
         if pb.signed_distance_m(inside) < 0.0:
             pb = Plane(-pb.normal, -pb.offset_m)
         sigma_rad = self.pixel_sigma_px / min(cam.camera.fx, cam.camera.fy)
+        if stretches is not None:
+            # To level, and oriented with the pipe on their positive side (as the edges').
+            normals = stretches[0] @ R.T
+            normals *= np.where(normals @ rays.mean(axis=0) < 0.0, -1.0, 1.0)[:, None]
+            stretches = (normals, stretches[1] @ R.T)
         return _View(
-            name, bis.rotated(R), pa, pb, cam, det, centre, rays, sigma_rad, self.plane_floor_m
+            name,
+            bis.rotated(R),
+            pa,
+            pb,
+            cam,
+            det,
+            centre,
+            rays,
+            sigma_rad,
+            self.plane_floor_m,
+            stretches,
         )
 
     def _stereo(
@@ -420,19 +475,18 @@ class Localizer:
         start = start or singles.get("mono-diameter")
         if start is None:
             raise DegenerateGeometryError("no single method to start the fused solution from")
-        constraints: list[AxisConstraint] = [
-            c for v in views for c in v.constraints(start.line, "tangent")
-        ]
-        if depth is not None:
-            constraints.append(depth)
         radius = self.rig.pipe_radius_m
+        extra = [] if depth is None else [depth]
         fit = fit_axis(
-            constraints,
+            [c for v in views for c in v.constraints(start.line, "tangent")] + extra,
             start.line,
             radius_m=radius,
             radius_sigma_m=_RADIUS_REL_SIGMA * radius,
             huber_k=_FUSED_HUBER_K,
         )
+        bent = self._bent_fit(views, fit, extra)
+        if bent is not None:
+            fit = bent
         if fit.dof > 0 and fit.chi2 > _FUSED_MAX_CHI2_PER_DOF * fit.dof:
             raise DegenerateGeometryError(
                 f"fused constraints are inconsistent (chi2 {fit.chi2:.0f} for {fit.dof} dof)"
@@ -443,6 +497,68 @@ class Localizer:
         return Localization(
             "fused", fit.line, fit.covariance * scale, start.min_angle_deg, tuple(names)
         )
+
+    def _bent_fit(
+        self, views: list[_View], straight: AxisFit, extra: list[AxisConstraint]
+    ) -> AxisFit | None:
+        """The fused axis as a parabola in level x, reported as its tangent at x = 1 m, when
+        the views show a bend; None when they do not (or cannot).
+
+        One plane per edge averages a bend's turn, so a straight fit leans toward the mean
+        direction of the seen stretch (1.5-4 m ahead), not the tangent at x = 1 m. Here each
+        edge is cut into :data:`_EDGE_STRETCHES` stretches along its length, each its own
+        tangent plane through the camera centre, compared with the chord of the bent axis
+        over that stretch (:attr:`AxisConstraint.chord_half_m`), and
+        :func:`~companion.localization.fusion.fit_axis` fits the curvatures with a weak
+        zero-mean prior (:attr:`curvature_sigma_per_m`), in two passes (the
+        constraints sit where each stretch's end rays meet the axis, first the straight
+        one, then the bent one).
+
+        The parabola replaces the straight fit only when (1) every edge is long enough to
+        cut, (2) some edge's stretch planes turn by :data:`_BEND_SCREEN_SIGMAS` plane sigmas
+        (a cheap screen: a straight pipe's edge is one plane), (3) its residuals are
+        consistent, and (4) its curvatures are significant: ``kappa^T C^-1 kappa`` with
+        ``C`` scaled by the fit's chi-square per degree of freedom (the pixel noise model is
+        conservative, so its own scale would call every bend noise) is at least
+        :attr:`curvature_min_q`. On a straight pipe the curvature would only add noise to
+        the extrapolated tangent.
+        """
+        if self.curvature_sigma_per_m is None:
+            return None
+        # A stub of an edge (a few samples at the image border) is trusted as a straight
+        # line only: cut, its stretches turn with their noise.
+        if any(v.stretches is None for v in views):
+            return None
+        # A cheap screen first: a straight pipe's edge is one plane, so its stretches' planes
+        # agree up to noise; fit a bend only where some edge's turn by a few plane sigmas.
+        if not any(_stretch_turn_rad(v) >= _BEND_SCREEN_SIGMAS * v.sigma_rad for v in views):
+            return None
+        radius = self.rig.pipe_radius_m
+        bent = straight
+        # Twice: the constraints are placed along the axis (where each end ray meets it),
+        # first the straight one's, then the bent one's.
+        for iterations in _BENT_ITERATIONS:
+            constraints = [
+                c for v in views for c in _stretch_constraints(v, bent.line, bent.curvature_per_m)
+            ]
+            bent = fit_axis(
+                constraints + extra,
+                bent.line,
+                radius_m=radius,
+                radius_sigma_m=_RADIUS_REL_SIGMA * radius,
+                huber_k=_FUSED_HUBER_K,
+                curvature_sigma_per_m=self.curvature_sigma_per_m,
+                tangent_x_m=_TANGENT_X_M,
+                iterations=iterations,
+                initial_curvature_per_m=bent.curvature_per_m,
+            )
+        if bent.dof > 0 and bent.chi2 > _FUSED_MAX_CHI2_PER_DOF * bent.dof:
+            return None
+        assert bent.curvature_covariance is not None
+        kappa = np.array(bent.curvature_per_m)
+        q = float(kappa @ np.linalg.solve(bent.curvature_covariance, kappa))
+        q /= max(bent.chi2 / max(bent.dof, 1), _MIN_CHI2_PER_DOF)
+        return bent if q >= self.curvature_min_q else None
 
     def _result(
         self,
@@ -461,6 +577,135 @@ class Localizer:
         return Localization(method, line, cov.covariance, min_angle_deg, names)
 
 
+def _edge_rays_body(cam: MountedCamera, edge: EdgeLine) -> NDArray[np.float64]:
+    """Unit rays (body) through one edge's samples, undistorted."""
+    if edge.points_norm is not None:
+        return cam.ray_body_normalized(edge.points_norm)
+    return cam.ray_body(edge.points_px)
+
+
+def _edge_planes_body(
+    cam: MountedCamera, det: Detection
+) -> tuple[Plane, Plane, tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
+    """Both edge planes of one detection (through the camera centre, in body) and, when
+    every edge is long enough to cut, the planes of :data:`_EDGE_STRETCHES` stretches of
+    each: their unit normals (2 x stretches, 3) and each stretch's first and last ray
+    (2 x stretches, 2, 3), body, unoriented; None for the stretches otherwise.
+
+    A plane through the centre that best contains unit rays has the normal least aligned
+    with them: the eigenvector of their scatter ``sum v v^T`` with the smallest eigenvalue
+    (:func:`companion.geometry.lines.plane_through_rays` takes the same vector as a
+    singular vector). A whole edge's scatter is the sum of its stretches', so all the
+    planes of a view are one batched eigen-decomposition.
+
+    :raises DegenerateGeometryError: when an edge's rays span no plane (all parallel).
+    """
+    scatters: list[NDArray[np.float64]] = []
+    ends: list[NDArray[np.float64]] = []
+    whole: list[int] = []  # where each edge's own scatter sits in ``scatters``
+    stretch: list[int] = []
+    for edge in det.edges:
+        rays = _edge_rays_body(cam, edge)
+        if len(rays) < 2:
+            raise DegenerateGeometryError("need at least two rays for a plane")
+        whole.append(len(scatters))
+        if len(rays) < _EDGE_STRETCHES * _MIN_STRETCH_SAMPLES:
+            scatters.append(rays.T @ rays)
+            continue
+        # In order along the edge, whatever order the detector reported its samples in.
+        along = np.subtract(edge.p1_px, edge.p0_px)
+        rays = rays[np.argsort(np.asarray(edge.points_px) @ along, kind="stable")]
+        n = len(rays)
+        cuts = [n * k // _EDGE_STRETCHES for k in range(_EDGE_STRETCHES + 1)]
+        parts = [rays[lo:hi].T @ rays[lo:hi] for lo, hi in zip(cuts[:-1], cuts[1:], strict=True)]
+        scatters.append(sum(parts[1:], parts[0]))
+        stretch += range(len(scatters), len(scatters) + len(parts))
+        scatters += parts
+        first_last = [i for lo, hi in zip(cuts[:-1], cuts[1:], strict=True) for i in (lo, hi - 1)]
+        ends.append(rays[first_last])
+    values, vectors = np.linalg.eigh(np.array(scatters))
+    normals = vectors[:, :, 0]
+    # The second eigenvalue is the square of plane_through_rays' second singular value.
+    if np.any(values[whole, 1] < 1e-18):
+        raise DegenerateGeometryError("rays are parallel")
+    centre = cam.centre_body
+    pa, pb = (Plane(normals[i], float(normals[i] @ centre)) for i in whole)  # unit normals
+    if len(stretch) < len(det.edges) * _EDGE_STRETCHES:
+        return pa, pb, None
+    return pa, pb, (normals[stretch], np.concatenate(ends).reshape(-1, 2, 3))
+
+
+def _stretch_turn_rad(view: _View) -> float:
+    """The largest angle between consecutive stretch planes of one edge of ``view``, rad."""
+    assert view.stretches is not None
+    n = view.stretches[0].reshape(2, _EDGE_STRETCHES, 3)
+    cos = np.abs(np.einsum("ekj,ekj->ek", n[:, :-1], n[:, 1:]))
+    return float(np.arccos(min(1.0, float(cos.min()))))
+
+
+def _stretch_constraints(
+    view: _View, line: PipeLine, curvature_per_m: tuple[float, float] = (0.0, 0.0)
+) -> list[AxisConstraint]:
+    """Tangent constraints of the stretches of each edge of ``view`` (:func:`_edge_planes_body`),
+    each placed at the axis points nearest its two end rays (as
+    :func:`companion.localization.fusion.plane_constraints` places a whole edge's), the axis
+    being ``line`` bent by ``curvature_per_m`` about x = :data:`_TANGENT_X_M` (as
+    :func:`companion.localization.fusion.fit_axis` bends it); each stretch's plane is
+    uncertain by the view's angle, as a whole edge's is (its two ends each ``pixel_sigma``
+    off). Vectorised over the stretches: this runs on every fused frame.
+    """
+    assert view.stretches is not None
+    normals, end_rays = view.stretches
+    centre = view.centre_m
+    offsets = normals @ centre
+    v = end_rays.reshape(-1, 3)
+    a, p0 = line.direction, line.point_m
+    slope = a / a[0]  # d(point)/dx of the line
+    kappa = np.array([0.0, *curvature_per_m])
+
+    def axis(
+        x: NDArray[np.float64], k: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The axis bent by ``k``: its points at level x and its unit tangents there."""
+        u = (x - _TANGENT_X_M)[:, None]
+        point = p0 + (x - p0[0])[:, None] * slope + 0.5 * u * u * k
+        tangent = slope + u * k
+        return point, tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+
+    # Level x of the axis points nearest each end ray: the closest points of the ray and
+    # the axis' tangent line, first the straight line's, then twice more along a bent axis
+    # (a far ray grazes the axis, so its nearest point moves far along it as the axis bends).
+    x = np.zeros(len(v))
+    for k in [np.zeros(3)] + ([kappa, kappa] if any(curvature_per_m) else []):
+        q, d = axis(x, k)
+        w = centre - q
+        b = np.einsum("ij,ij->i", v, d)
+        den = np.maximum(1.0 - b * b, 1e-9)
+        t = (np.einsum("ij,ij->i", d, w) - b * np.einsum("ij,ij->i", v, w)) / den
+        x = q[:, 0] + t * d[:, 0]
+    x_ends = x.reshape(-1, 2)
+    lo_x, hi_x = x_ends.min(axis=1), x_ends.max(axis=1)
+    # A short stretch still constrains the direction over half a metre (as plane_constraints).
+    mid, seen_half = 0.5 * (lo_x + hi_x), 0.5 * (hi_x - lo_x)
+    half = np.maximum(seen_half, 0.2)
+    xs = np.column_stack([mid - half, mid + half])
+    pts, _ = axis(xs.ravel(), kappa)
+    dist = np.linalg.norm(pts - centre, axis=1).reshape(-1, 2)
+    sigma = np.hypot(view.sigma_rad * dist, view.floor_m)
+    return [
+        AxisConstraint(
+            "tangent",
+            float(xs[k, j]),
+            float(sigma[k, j]),
+            normal=normals[k],
+            offset_m=float(offsets[k]),
+            chord_half_m=float(seen_half[k]),
+        )
+        for k in range(len(normals))
+        for j in (0, 1)
+    ]
+
+
 @dataclass(frozen=True, slots=True)
 class _View:
     """What one camera's detection says about the axis, in level."""
@@ -475,6 +720,9 @@ class _View:
     end_rays: NDArray[np.float64]
     sigma_rad: float
     floor_m: float
+    #: The edges' stretches (:func:`_edge_planes_body`) in level: unit normals oriented
+    #: with the pipe on their positive side, and end rays; None when an edge is too short.
+    stretches: tuple[NDArray[np.float64], NDArray[np.float64]] | None
 
     def constraints(self, line: PipeLine, kind: str) -> list[AxisConstraint]:
         """``"plane"``: the bisector; ``"tangent"``: both edge planes; near ``line``."""
