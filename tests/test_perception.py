@@ -10,6 +10,7 @@ import pytest
 
 from companion.geometry.rig import DEFAULT_RIG_PATH, load_rig
 from companion.perception import PipetrackDetector
+from companion.perception.pipetrack import _trim_caps
 from companion.sim.lockstep import camera_specs
 from sitl.camera import Cylinder, SimCamera
 from sitl.frames import R_from_rpy
@@ -308,3 +309,125 @@ def test_other_segmentation_scales_find_the_same_silhouette(scale):
         assert np.median(d) < 1.0
     with pytest.raises(ValueError):
         PipetrackDetector(segment_scale=3)
+
+
+def _faint_band(
+    rng: np.random.Generator, far_contrast: float, bend_v: float | None = None
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """A band brighter in green, darker in blue than a textured floor, clear below row 240 and
+    at ``far_contrast`` of that above it (a far end fading into the water), noise 6 levels;
+    above ``bend_v`` it bends right (0.5 px per row). Returns the image and the two edges'
+    u(v) (raw pixels, no camera model)."""
+    h, w = 480, 640
+    texture = 1.0 + 0.05 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u, right_u = 250.0 + 0.1 * vv, 290.0 + 0.15 * vv
+    if bend_v is not None:
+        shift = np.where(vv < bend_v, 0.5 * (bend_v - vv), 0.0)
+        left_u, right_u = left_u + shift, right_u + shift
+    inside = (uu > left_u) & (uu < right_u)
+    k = np.where(vv > 240, 1.0, far_contrast)
+    floor = np.array([100.0, 120.0, 90.0])
+    pipe = floor + k[..., None] * np.array([-25.0, 25.0, 10.0])
+    img = np.where(inside[..., None], pipe, floor) * texture[..., None]
+    img = np.clip(img + rng.normal(0.0, 6.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
+def _polyline_errors(det, truth_u: tuple[np.ndarray, np.ndarray]) -> list[tuple[float, np.ndarray]]:
+    """Per edge (left to right): the polyline's top row and its samples' |u - true u(v)|."""
+    out = []
+    edges = sorted(det.edges, key=lambda e: e.p0_px[0] + e.p1_px[0])
+    for edge, true_u in zip(edges, truth_u, strict=True):
+        p = edge.polyline_px
+        err = np.abs(p[:, 0] - np.interp(p[:, 1], np.arange(len(true_u)), true_u))
+        out.append((float(p[:, 1].min()), err))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_faint_far_end_is_followed_along_the_straight_edge_and_not_past_a_bend(seed):
+    """Above row 240 the band keeps 15 % of its contrast: too faint for any few scan lines,
+    clear over a few dozen. Straight, both edges are reported up to near the top (above row
+    120) and on the true edges; bent at row 200, no edge runs past the bend along the straight
+    line (the reported samples stay on the true, bent edges and end near the bend)."""
+    img, truth = _faint_band(np.random.default_rng(seed), 0.15)
+    det = PipetrackDetector().detect(img)
+    assert det is not None
+    for top_v, err in _polyline_errors(det, truth):
+        assert top_v < 120.0
+        assert np.percentile(err, 95) < 1.5 and err.max() < 2.5
+    img, truth = _faint_band(np.random.default_rng(seed), 0.15, bend_v=200.0)
+    det = PipetrackDetector().detect(img)
+    assert det is not None
+    for top_v, err in _polyline_errors(det, truth):
+        assert top_v > 150.0
+        assert np.percentile(err, 95) < 1.5 and err.max() < 3.0
+
+
+def _wedge(rng: np.random.Generator, disc: bool = False) -> tuple[np.ndarray, tuple]:
+    """A wide wedge (60 px wide at the top, 170 at the bottom, a near pipe on a narrow lens)
+    clear only in its bottom 150 rows, 15 % of that above (turbid water); or, with ``disc``,
+    a half disc of radius 110 px on the bottom border with the wedge's clear colour (a rock)."""
+    h, w = 480, 640
+    texture = 1.0 + 0.05 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u, right_u = 300.0 - 0.1 * vv, 360.0 + 0.12 * vv
+    if disc:
+        inside = (uu - 330.0) ** 2 + (vv - 479.0) ** 2 < 110.0**2
+    else:
+        inside = (uu > left_u) & (uu < right_u)
+    k = np.where(vv > 330, 1.0, 0.15)
+    floor = np.array([100.0, 120.0, 90.0])
+    pipe = floor + k[..., None] * np.array([-25.0, 25.0, 10.0])
+    img = np.where(inside[..., None], pipe, floor) * texture[..., None]
+    img = np.clip(img + rng.normal(0.0, 6.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_a_wide_pipe_seen_only_near_the_border_is_found_but_a_rock_there_is_not(seed):
+    """Only the wedge's lit near stretch segments (a blob about as wide as it is long, on the
+    bottom border): it is tried as a pipe stub, and its edges, followed up the faint rest,
+    lie on the true edges well past it. A half disc on the border is as compact but its
+    flanks do not go on: none."""
+    img, truth = _wedge(np.random.default_rng(seed))
+    det = PipetrackDetector().detect(img)
+    assert det is not None
+    for top_v, err in _polyline_errors(det, truth):
+        assert top_v < 200.0  # the stub ends at row 330
+        assert np.percentile(err, 95) < 1.5 and err.max() < 2.5
+    img, _ = _wedge(np.random.default_rng(seed), disc=True)
+    assert PipetrackDetector().detect(img) is None
+
+
+def test_blob_end_caps_are_trimmed_but_not_where_the_blob_meets_the_border():
+    """Scan samples of a blob 30 to 40 px wide whose top end (inside the image) rounds off
+    over four scan lines (each at least half as narrow again as the 30 % the trim allows) and
+    whose bottom runs into the last scan line: the four narrowing samples go, the rest stay."""
+    rows = np.arange(20.0, 121.0, 2.0)
+    lo, hi = 50.0 - 0.05 * rows, 80.0 + 0.05 * rows
+    cap = np.array([14.0, 12.0, 10.0, 8.0])  # how far in each side the cap is
+    lo[:4] += cap
+    hi[:4] -= cap
+    lo_t, hi_t, rows_t = _trim_caps(lo, hi, rows, 640.0, last_row=120.0)
+    assert rows_t[0] == rows[4] and rows_t[-1] == rows[-1]
+    np.testing.assert_array_equal(lo_t, lo[4:])
+    np.testing.assert_array_equal(hi_t, hi[4:])
+    # The same cap at the bottom end is trimmed only when asked to (``last_row``).
+    flip = rows[-1] + rows[0] - rows[::-1]
+    _, _, rows_f = _trim_caps(lo[::-1], hi[::-1], flip, 640.0)
+    assert len(rows_f) == len(rows)
+    _, _, rows_f = _trim_caps(lo[::-1], hi[::-1], flip, 640.0, last_row=200.0)
+    assert rows_f[-1] == flip[-5]
+    # Where the blob is cut by a side border (its first column, -0.5 as _scan reports it) it
+    # is narrow, but that is not a cap.
+    cut_lo, cut_hi = lo.copy(), hi.copy()
+    cut_lo[:4], cut_hi[:4] = -0.5, 10.0
+    _, _, rows_s = _trim_caps(cut_lo, cut_hi, rows, 640.0, last_row=120.0)
+    assert rows_s[0] == rows[0]
+    _, _, rows_s = _trim_caps(cut_lo + 1.0, cut_hi, rows, 640.0, last_row=120.0)  # off it
+    assert rows_s[0] == rows[4]
+    # With the blob's top on the first scan line (the image border), nothing is trimmed there.
+    lo_b, _, rows_b = _trim_caps(lo, hi, rows - 20.0, 640.0, last_row=100.0)
+    assert len(rows_b) == len(rows)

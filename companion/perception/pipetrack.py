@@ -6,12 +6,15 @@
 2. Learn the floor's colour statistics (its texture's 3 x 3 covariance, with the pipe trimmed
    out) and segment what lies more than a few floor standard deviations from it (Mahalanobis
    distance: a pipe that differs from the floor in colour but not in brightness is found), with
-   Otsu's split of that distance when it is higher; keep the largest elongated blob.
+   Otsu's split of that distance when it is higher; keep the largest elongated blob, else a
+   compact blob on the image border as a pipe stub (the lit near stretch of a wide pipe whose
+   far end fades into turbid water), kept only if its edges go on well past it.
 3. Scan the blob's two boundaries across the pipe's image direction (rows when the pipe runs up
    and down the image, columns otherwise). Where the blob runs into the image border, its
    boundary is the border, not an edge: those samples are dropped. A pipe with one side beyond
    the border has no two-edge detection; its visible edge is followed frame to frame (a
-   one-edge prior) so that the image is reported as none without segmenting it again.
+   one-edge prior) so that the image is reported as none without segmenting it again. The
+   blob's far-end cap inside the image (where the segmentation fades) is not an edge either.
 4. Refine every boundary sample to subpixel accuracy at full resolution at the gradient peak of
    Fisher's discriminant between blob and floor (the channel mix that separates them best),
    then follow each edge past the blob's ends (the far end of a pipe, a few pixels wide, is
@@ -22,6 +25,9 @@
 5. Fit each edge as a straight line in *undistorted* coordinates when the camera model is
    known (a straight pipe is a straight line only after undistortion), with outlier rejection;
    a pipe that bends in view is fitted on its nearest samples (the localizer uses the line).
+   Each edge's polyline is then continued along its fitted line as far as the colour gradient
+   there, summed over long chunks, stands out of the noise (a far end too faint for any few
+   scan lines).
 
 Frame to frame, the previous frame's edges, moved as they moved the frame before, are searched
 for on a few scan lines, shifted by the offset found there, and refined (steps 4 and 5 only);
@@ -92,6 +98,16 @@ _EXTEND_CLEAR = 1.5
 #: refine's (three lines) times sqrt(lines / 3).
 _EXTEND_HALF_LINES = 6
 _EXTEND_NOISE_SCALE = math.sqrt((2 * _EXTEND_HALF_LINES + 1) / 3.0)
+#: Continuing an edge along its straight fit (:meth:`PipetrackDetector._continued`): scan
+#: lines per chunk, and the chi-square of the colour gradient summed over a chunk that keeps
+#: the chunk (three degrees of freedom, the 99.9 % point: noise alone passes once in 1000
+#: chunks).
+_CONTINUE_CHUNK = 12
+#: ... the scan lines summed at each (relative to it: the step between scan lines, 4 px)
+_CONTINUE_LINES = np.arange(-1, 3)
+_CONTINUE_CHI2 = 16.27
+#: ... where the noise is measured: this far outside the line (px), beyond the pipe.
+_CONTINUE_OFF_PX = (6.0, 10.0, 14.0, 18.0)
 #: A sample further than this from the running median of its neighbours is dropped from the
 #: edge's polyline (an isolated speck of marine snow on the edge), px.
 _POLYLINE_TOL_PX = 1.5
@@ -231,7 +247,11 @@ class PipetrackDetector(Detector):
             elif self._one_edge_still(bgr, prior, lo if lo is not None else hi):
                 return None
         det = self._detect_full(bgr)
-        self._since_full = 0
+        # A weak segmentation (a blob diluted by a dark corner, a faint pipe) carries its low
+        # contrast into every frame-to-frame detection that follows it: segment the next
+        # frame again instead, until the contrast is clear.
+        weak = det is not None and det.confidence < _RESEGMENT_BELOW
+        self._since_full = self.full_every if weak else 0
         return det
 
     def reset(self) -> None:
@@ -278,6 +298,8 @@ class PipetrackDetector(Detector):
         # The largest elongated blob is the pipe. Compact blobs (a rock, a dark vignetted
         # corner) can be larger: look at the few largest.
         found = None
+        stub = None
+        mh, mw = mask.shape
         for best in 1 + np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable")[:_BLOBS_TRIED]:
             if stats[best, cv2.CC_STAT_AREA] < self.min_area_frac * mask.size:
                 break
@@ -286,11 +308,36 @@ class PipetrackDetector(Detector):
             m = cv2.moments(blob8, binaryImage=True)
             cov = np.array([[m["mu20"], m["mu11"]], [m["mu11"], m["mu02"]]]) / m["m00"]
             evals, evecs = np.linalg.eigh(cov)
-            if evals[0] > 0 and np.sqrt(evals[1] / evals[0]) >= self.min_elongation:
+            if evals[0] <= 0:
+                continue
+            elongation = float(np.sqrt(evals[1] / evals[0]))
+            if elongation >= self.min_elongation:
                 found = blob, blob8, evecs
                 break
+            # A wide pipe whose far end fades into turbid water segments as only its lit near
+            # stretch, cut by the image border: a stub too short to look elongated (the narrow
+            # camera's wedge, 1.2 to 2.4). It is tried when no elongated blob is found; its
+            # edges must then be followed well past it (see _STUB_MIN_EXTENT).
+            x0, y0, bw, bh = (int(v) for v in stats[best, :4])
+            # The near end of a pipe ahead of a down-looking camera enters at the bottom.
+            # (Stubs on the top border too found the riser's buoyancy modules, a string of
+            # wider cylinders, as pipes: 14 % false positives over them in the lockstep run.)
+            on_rows = y0 + bh == mh
+            # A stub is a short stretch of a pipe, not something wide and long that is
+            # merely not elongated (a riser's buoyancy modules filling the view).
+            short = bw <= _STUB_MAX_WIDTH * mw and bh <= _STUB_MAX_HEIGHT * mh
+            if stub is None and on_rows and short and elongation >= _STUB_MIN_ELONGATION:
+                # Its principal axes say little about its direction; the border it enters
+                # by does (it runs up the image from there), unless a corner.
+                vert = None if x0 == 0 or x0 + bw == mw else True
+                stub = blob, blob8, evecs, vert
+        is_stub = found is None and stub is not None
+        stub_vertical = None
         if found is None:
-            return None
+            if stub is None:
+                return None
+            found = stub[:3]
+            stub_vertical = stub[3]
         blob, blob8, evecs = found
         # Fisher's discriminant between the blob and the floor: the channel weights that
         # separate them best, used to find the edges at full resolution.
@@ -300,11 +347,24 @@ class PipetrackDetector(Detector):
         weights = lda / mean_bg
         weights *= 1.0 / max(float(np.abs(weights).sum()), 1e-12)
         separation = float(np.sqrt(mu @ lda))
+        # A blob that ran into something else on its way (a dark vignetted corner next to the
+        # pipe's near end) has a mean diluted by it: its typical pixel along the mean's
+        # colour direction (the pipe's majority) measures the pipe's contrast then.
+        if separation > 0.0:
+            along = (whiten @ mu) / separation
+            typical = float(_median(y[blob] @ along))
+            separation = max(separation, typical)
         long_axis = evecs[:, 1]
         step = max(1, self.step_px // f)
         vertical = abs(long_axis[1]) >= abs(long_axis[0])
+        if stub_vertical is not None:
+            vertical = stub_vertical
         b = blob if vertical else blob.T
         lo, hi, rows = _scan(b, step)
+        # The far end's cap only: the start of the scan (the top, where a pipe ahead fades);
+        # trimming the other end as well cost the curved lockstep run 0.7 % TP (the near end
+        # is lit and clear, or cut by a border).
+        lo, hi, rows = _trim_caps(lo, hi, rows, float(b.shape[1]))
         # Where the blob runs into the image border, its boundary there is the border, not a
         # pipe edge: those samples are dropped before refining (refined, they would settle on
         # whatever step lies near the border).
@@ -325,7 +385,8 @@ class PipetrackDetector(Detector):
             return None
         return self._edges(
             bgr, prior, lo_track, hi_track, min_valid=0.0, half_window_px=_HALF_WINDOW_FULL_PX,
-            previous=previous,
+            previous=previous, min_extent=_STUB_MIN_EXTENT if is_stub else 0.0,
+            half_lines=_STUB_HALF_LINES if is_stub else 1,
         )
 
     def _keep_one_edge(
@@ -479,6 +540,8 @@ class PipetrackDetector(Detector):
         half_window_px: int = _HALF_WINDOW_NEAR_PX,
         previous: _Prior | None = None,
         min_fit_quality: float = 0.0,
+        min_extent: float = 0.0,
+        half_lines: int = 1,
     ) -> Detection | None:
         """Refine both boundaries near coarse positions, fit them, score the detection.
 
@@ -488,19 +551,31 @@ class PipetrackDetector(Detector):
         ``min_valid`` of its samples on a clear step is none, and so is one whose line-fit
         quality (1 - the sum of both edges' RMS residuals / 4 px) is below
         ``min_fit_quality`` (frame to frame: edges that came out much more ragged than the
-        last frame's were followed onto something else). On success, it becomes the next
-        frame's prior, with the edges' motion since ``previous``.
+        last frame's were followed onto something else), and one whose edges, followed past
+        the blob, span fewer than ``min_extent`` times their mean separation along the pipe
+        (a compact blob on the bottom border tried as a pipe stub: a rock's flanks do not
+        go on).
+        On success, it becomes the next frame's prior, with the edges' motion since ``previous``.
         """
         n_lo, n_hi = len(lo_track[0]), len(hi_track[0])
         if min(n_lo, n_hi) < 5:
             return None
         # Both edges in one refine (its fixed cost is most of its cost at these sizes).
+        slope: float | Points = 0.0
+        if half_lines > 1:
+            # Summed along each edge's coarse course (a faint edge, averaged along itself).
+            slope = np.concatenate([
+                np.full(n_lo, _line_fit(*lo_track)[2]), np.full(n_hi, _line_fit(*hi_track)[2])
+            ])
         ref, noise = _refine_core(
             bgr, prior.vertical, prior.weights,
             np.concatenate([lo_track[0], hi_track[0]]),
             np.concatenate([lo_track[1], hi_track[1]]),
             np.concatenate([np.ones(n_lo), -np.ones(n_hi)]), half_window_px,
+            half_lines=half_lines, slope=slope,
         )
+        # The noise of a three-line sum, as the later refines (:func:`_extend`) scale it.
+        noise *= math.sqrt(3.0 / (2 * half_lines + 1))
         lo_found = _valid(lo_track[0], ref[:n_lo], min_valid)
         if lo_found is None:
             return None
@@ -512,18 +587,19 @@ class PipetrackDetector(Detector):
         )
         if lo is None or hi is None:
             return None
-        if prior.vertical:
-            left = np.column_stack([lo[1], lo[0]])
-            right = np.column_stack([hi[1], hi[0]])
-        else:
-            left = np.column_stack([lo[0], lo[1]])
-            right = np.column_stack([hi[0], hi[1]])
+        left, right = _image_xy(prior.vertical, lo), _image_xy(prior.vertical, hi)
         # Both edges' samples undistorted in one call, their end points distorted in one.
         work = self._to_work(np.concatenate([left, right]))
         f0 = self._fit(left, work[: len(left)])
         f1 = self._fit(right, work[len(left) :])
         if f0 is None or f1 is None:
             return None
+        # The edges as seen, continued along their straight fits where the image bears them
+        # out over whole stretches (the far end of a pipe in turbid water).
+        lo_seen, hi_seen = self._continued(bgr, prior, (lo, hi), (f0[1], f1[1]))
+        if min_extent > 0.0 and not _long_enough(lo_seen, hi_seen, min_extent):
+            return None
+        left, right = _image_xy(prior.vertical, lo_seen), _image_xy(prior.vertical, hi_seen)
         ends = np.concatenate([f0[1], f1[1]])
         if self.camera is not None:
             ends = self.camera.normalized_to_pixels(ends / self.camera.fx)
@@ -545,6 +621,128 @@ class PipetrackDetector(Detector):
             prior, tracks=(lo, hi), motion=motion, fit_quality=fit_quality
         )
         return Detection((e0, e1), centre, confidence)
+
+    def _continued(
+        self,
+        bgr: NDArray[np.uint8],
+        prior: _Prior,
+        tracks: tuple[Track, Track],
+        fits: tuple[Points, Points],
+    ) -> tuple[Track, Track]:
+        """Both edges' samples (``tracks``: scan-line coordinate, position across) continued
+        past both ends along their straight fits (``fits``: each fit's end points in working
+        coordinates, :meth:`_to_work`), as far as the image bears each continuation out.
+
+        Beyond where :func:`_extend` loses an edge (a faint far end, a step below the noise
+        on any few scan lines), a straight pipe's edge still lies on its fitted line: the
+        colour gradient across the line is summed over chunks of :data:`_CONTINUE_CHUNK`
+        scan lines at the line's position, and a chunk bears the line out when that sum's
+        chi-square in the noise of the same sums just outside the lines exceeds
+        :data:`_CONTINUE_CHI2` (and its part along the near end's colour mix is not of the
+        wrong sign). Two failing chunks in a row end the continuation, and so do the image
+        border and the point where the two fitted lines meet (the vanishing point). A bend,
+        a pipe end or a wrong fit puts the line off the edge, where the sum is noise.
+        """
+        h, w = bgr.shape[:2]
+        span, across = (h, w) if prior.vertical else (w, h)
+        reach = _CONTINUE_CHUNK * self.step_px
+        if all(float(r[0]) < 1.0 + reach and float(r[-1]) > span - 2.0 - reach
+               for r, _ in tracks):
+            return tracks  # every edge already runs to the border, or nearly
+        (a0, a1), (b0, b1) = fits
+        # Where the two fitted lines meet (working coordinates), if they do.
+        da, db = a1 - a0, b1 - b0
+        cross = float(da[0] * db[1] - da[1] * db[0])
+        meet = None
+        if abs(cross) > 1e-9 * float(np.hypot(*da) * np.hypot(*db)):
+            t_meet = float((b0 - a0)[0] * db[1] - (b0 - a0)[1] * db[0]) / cross
+            meet = a0 + t_meet * da
+        step = float(self.step_px)
+        out: list[Track] = []
+        batch: list[tuple[int, Points, Points, float]] = []
+        for i, ((r, p), (e0, e1), rising) in enumerate(zip(tracks, fits, (1.0, -1.0), strict=True)):
+            # The fitted line sampled over the whole image, in image pixels.
+            d = (e1 - e0) / max(float(np.hypot(*(e1 - e0))), 1e-12)
+            t_max = float(np.hypot(w, h)) * 2.0 + 10.0
+            t = np.arange(-t_max, t_max, 3.0)  # (interpolated between: the lens is smooth)
+            pts = e0[None, :] + t[:, None] * d[None, :]
+            if meet is not None:
+                # Only the side of the meeting point the samples are on, short of it by a few
+                # pixels (there the two edges are closer than the refine can tell apart).
+                s_meet = float((meet - e0) @ d)
+                s_mid = 0.5 * (float((e1 - e0) @ d))
+                keep = (t < s_meet - 4.0) if s_meet > s_mid else (t > s_meet + 4.0)
+                pts = pts[keep]
+            if self.camera is not None:
+                pts = self.camera.normalized_to_pixels(pts / self.camera.fx)
+            if len(pts) < 2:
+                out.append((r, p))
+                continue
+            sc, ac = (pts[:, 1], pts[:, 0]) if prior.vertical else (pts[:, 0], pts[:, 1])
+            inside = (sc >= 1.0) & (sc <= span - 2.0) & (ac >= 2.0) & (ac <= across - 3.0)
+            sc, ac = sc[inside], ac[inside]
+            if len(sc) < 2:
+                out.append((r, p))
+                continue
+            order = np.argsort(sc, kind="stable")
+            sc, ac = sc[order], ac[order]
+            for direction in (-1.0, 1.0):
+                start = float(r[0]) if direction < 0 else float(r[-1])
+                limit = float(sc[0]) if direction < 0 else float(sc[-1])
+                n = int((start - limit) * -direction // step)
+                if n < _CONTINUE_CHUNK:
+                    continue
+                rows = start + direction * step * np.arange(1.0, n + 1.0)
+                batch.append((i, rows, np.interp(rows, sc, ac), rising))
+            out.append((r, p))
+        if not batch:
+            return out[0], out[1]
+        g = _steps_at(
+            bgr, prior.vertical,
+            np.concatenate([b[1] for b in batch]), np.concatenate([b[2] for b in batch]),
+            np.concatenate([np.full(len(b[1]), b[3]) for b in batch]),
+        )
+        # Chunk sums of the colour gradient on the line and beside it, per continuation.
+        sums_at, sums_off = [], []
+        k = 0
+        for _, rows, _, _ in batch:
+            n_chunks = len(rows) // _CONTINUE_CHUNK
+            part = g[:, k : k + n_chunks * _CONTINUE_CHUNK]
+            k += len(rows)
+            chunk = part.reshape(part.shape[0], n_chunks, _CONTINUE_CHUNK, -1).sum(axis=2)
+            sums_at.append(chunk[0])
+            sums_off.append(chunk[1:].reshape(-1, chunk.shape[-1]))
+        # The chunk sums' noise covariance from those beside the lines (floor and water
+        # only): the far end's contrast is in whatever colour the water leaves it, not the
+        # near end's, so the test is on the colour step's length in that noise (chi-square,
+        # three degrees of freedom), with its brightness part along the near end's mix
+        # required not to point the wrong way.
+        off = np.concatenate(sums_off).astype(np.float64)
+        if len(off) < 12:
+            return out[0], out[1]
+        off_c = off - off.mean(axis=0)
+        cov = (off_c.T @ off_c) / (len(off) - 1) + 1e-6 * np.eye(off.shape[1])
+        inv = np.linalg.inv(cov)
+        for (i, rows, pos, _), at in zip(batch, sums_at, strict=True):
+            chi2 = ((at @ inv) * at).sum(axis=1)
+            along = at @ prior.weights
+            bad = (chi2 < _CONTINUE_CHI2) | (along < 0.0)
+            # One chunk without the evidence between two with it is kept (a fish, a speck
+            # of marine snow on the edge); two in a row end the continuation.
+            two = np.flatnonzero(bad[:-1] & bad[1:])
+            n_ok = int(two[0]) if len(two) else len(bad)
+            while n_ok > 0 and bad[n_ok - 1]:
+                n_ok -= 1
+            n_ok *= _CONTINUE_CHUNK
+            if n_ok == 0:
+                continue
+            r, p = out[i]
+            new_r, new_p = rows[:n_ok], pos[:n_ok]
+            if new_r[0] < r[0]:
+                out[i] = (np.concatenate([new_r[::-1], r]), np.concatenate([new_p[::-1], p]))
+            else:
+                out[i] = (np.concatenate([r, new_r]), np.concatenate([p, new_p]))
+        return out[0], out[1]
 
     def _design(self, width_px: int, height_px: int) -> NDArray[np.float64]:
         key = (width_px, height_px)
@@ -809,6 +1007,23 @@ _SMOOTH_PX = 5
 _GRID = (32, 24)
 #: How many of the largest blobs are tried for the pipe, largest first.
 _BLOBS_TRIED = 3
+#: A whole-image detection less confident than this is segmented again on the next frame.
+_RESEGMENT_BELOW = 0.5
+#: A compact blob on the image's bottom border is tried as a pipe stub (the lit near stretch
+#: of a pipe fading into turbid water) when its principal axes' ratio is at least this ...
+_STUB_MIN_ELONGATION = 1.0
+#: ... and no wider and taller than these shares of the image (the turbid pass's stubs are
+#: at most 0.27 and 0.53; the riser's buoyancy modules, up to 0.63 and 0.93, found as stubs
+#: gave 14 % false positives over them in the lockstep run) ...
+_STUB_MAX_WIDTH = 0.3
+_STUB_MAX_HEIGHT = 0.55
+#: ... and its edges, followed past it, span at least this many times their separation.
+_STUB_MIN_EXTENT = 2.0
+#: A stub's edges are refined on this many pixel rows either side of each scan line (summed
+#: along the edge: a pipe that fades into the water is faint near its lit stretch too).
+_STUB_HALF_LINES = 6
+#: A blob's end is a cap while it is this share narrower than its straight width trend.
+_CAP_WIDTH_SHARE = 0.3
 #: Chi-square 99 % point with 3 degrees of freedom.
 _CHI2_3_99 = 11.34
 #: Row vector summing three channels (cv2.transform).
@@ -925,6 +1140,40 @@ def _refine_core(
     return out, level
 
 
+def _steps_at(
+    img: NDArray[np.uint8],
+    vertical: bool,
+    rows: Points,
+    pos: Points,
+    rising: NDArray[np.float64],
+) -> NDArray[np.float32]:
+    """Per-channel gradients across each scan line, summed over the scan line and its
+    neighbours :data:`_CONTINUE_LINES` (the gap to the next scan line: every row counts),
+    with :func:`_refine_core`'s kernel ([-1 -2 0 2 1] / 4), at ``pos`` (linearly interpolated
+    between pixels) and at :data:`_CONTINUE_OFF_PX` px outside it (beyond the edge, away from
+    the pipe: ``rising`` +1 for a low-side edge): shape (1 + offsets, n, 3), signed so that
+    the pipe side minus the outside is positive."""
+    H, W = img.shape[:2]
+    h, w = (H, W) if vertical else (W, H)
+    r = np.minimum(np.maximum(np.round(rows).astype(np.intp), 1), h - 3)
+    at = np.concatenate([[0.0], -np.asarray(_CONTINUE_OFF_PX, dtype=np.float64)])
+    centres = pos[None, :] + at[:, None] * rising[None, :]  # (1 + offsets, n)
+    base = np.floor(centres).astype(np.intp)
+    frac = (centres - base).astype(np.float32)[..., None]
+    offsets = np.arange(-2, 4)
+    cols = np.minimum(np.maximum(base[..., None] + offsets, 0), w - 1)  # (k, n, 6)
+    line = r[None, :, None] + _CONTINUE_LINES[:, None, None]  # (lines, n, 1)
+    cols4 = cols[:, None]  # (k, 1, n, 6)
+    idx = line[None] * W + cols4 if vertical else cols4 * W + line[None]  # (k, lines, n, 6)
+    patch = img.reshape(-1, img.shape[2]).take(idx.reshape(-1), axis=0).astype(np.float32)
+    prof = patch.reshape(*idx.shape, img.shape[2]).sum(axis=1)  # (k, n, 6, c)
+    g0 = (prof[:, :, 4] - prof[:, :, 0]) + 2.0 * (prof[:, :, 3] - prof[:, :, 1])
+    g1 = (prof[:, :, 5] - prof[:, :, 1]) + 2.0 * (prof[:, :, 4] - prof[:, :, 2])
+    sign = (0.25 * rising.astype(np.float32))[None, :, None]
+    out: NDArray[np.float32] = ((1.0 - frac) * g0 + frac * g1) * sign
+    return out
+
+
 def _extend(
     img: NDArray[np.uint8],
     prior: _Prior,
@@ -1032,6 +1281,53 @@ def _extend(
     return out
 
 
+def _long_enough(lo: Track, hi: Track, min_extent: float) -> bool:
+    """Whether two edges' samples span at least ``min_extent`` times the edges' median
+    separation along the scan-line axis (an elongated pipe, not a compact blob)."""
+    span = max(float(lo[0][-1]), float(hi[0][-1])) - min(float(lo[0][0]), float(hi[0][0]))
+    r0, r1 = max(float(lo[0][0]), float(hi[0][0])), min(float(lo[0][-1]), float(hi[0][-1]))
+    if r1 <= r0:
+        return False
+    rows = np.linspace(r0, r1, 16)
+    width = float(_median(np.abs(np.interp(rows, hi[0], hi[1]) - np.interp(rows, lo[0], lo[1]))))
+    return span >= min_extent * max(width, 1.0)
+
+
+def _trim_caps(
+    lo: Points, hi: Points, rows: Points, across: float, last_row: float | None = None
+) -> tuple[Points, Points, Points]:
+    """The blob's boundary samples (:func:`_scan`) without its end caps: where the blob ends
+    inside the image (its first scan line after row 0, and with ``last_row`` given, its last
+    before ``last_row``; None leaves the last end as it is), the scan lines cross its rounded or
+    tapering end, whose boundary is where the segmentation faded, not the pipe's edges.
+    From each such end, samples are dropped while the blob is narrower than the width a
+    straight fit of width against scan line predicts there (less :data:`_CAP_WIDTH_SHARE`),
+    so that the edges are refined on their sides and followed past the end (:func:`_extend`).
+    A sample where the blob meets the side borders (column 0 or ``across - 1``) is narrow
+    because the border cuts the pipe, not a cap: trimming stops there (the edge that is not
+    on the border is still an edge).
+    """
+    n = len(rows)
+    if n < 8:
+        return lo, hi, rows
+    width = hi - lo
+    med = float(_median(width))
+    ok = width >= 0.5 * med
+    if np.count_nonzero(ok) < 5:
+        return lo, hi, rows
+    r_mean, w_mean, slope = _line_fit(rows[ok], width[ok])
+    narrow = width < (1.0 - _CAP_WIDTH_SHARE) * (w_mean + slope * (rows - r_mean)) - 1.0
+    narrow &= (lo > 0.0) & (hi < across - 1.0)
+    start, stop = 0, n
+    if rows[0] > 0.0:
+        while start < n // 3 and narrow[start]:
+            start += 1
+    if last_row is not None and rows[-1] < last_row:
+        while stop > n - n // 3 and narrow[stop - 1]:
+            stop -= 1
+    return lo[start:stop], hi[start:stop], rows[start:stop]
+
+
 def _valid(rows: Points, ref: Points, min_valid: float) -> Track | None:
     """The refined samples with a clear step (finite ``ref``), sorted by scan line; None when
     fewer than five, or fewer than ``min_valid`` of ``rows``."""
@@ -1078,3 +1374,11 @@ def _centre(a: EdgeLine, b: EdgeLine) -> EdgeLine:
     c0 = (0.5 * (a0u + b0u), 0.5 * (a0v + b0v))
     c1 = (0.5 * (a1u + b1u), 0.5 * (a1v + b1v))
     return EdgeLine(np.array([c0, c1]), c0, c1)
+
+
+def _image_xy(vertical: bool, samples: tuple[NDArray[np.float64], NDArray[np.float64]]) -> (
+    NDArray[np.float64]
+):
+    """Edge samples (along, across) as image (u, v) points: ``vertical`` edges run along v."""
+    a, b = samples
+    return np.column_stack([b, a]) if vertical else np.column_stack([a, b])
