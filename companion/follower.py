@@ -11,6 +11,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,11 @@ from guidance import MpcConfig, MpcReference, MpcResult, MpcWeights, PipeMpc, Re
 from guidance.standoff import RiserProfile, cone_range_m, cone_rays, depth_shift_for_range_m
 
 log = logging.getLogger(__name__)
+
+#: Echo samples kept to match frames to (at 10 Hz: the last 3 s).
+_RANGE_HISTORY = 30
+#: An echo sample further than this from a frame's capture time is not used with it, s.
+_RANGE_MAX_AGE_S = 0.5
 
 
 class Phase(enum.Enum):
@@ -218,7 +224,9 @@ class PipeFollower:
             fault_action=ap.fault_action,
         )
         self.phase = Phase.CONNECTING
-        self._last_range: RangeSample | None = None
+        # The echo samples of the last seconds: a frame reaches the service after its
+        # capture (transfer, decode), and takes the echo sampled nearest its capture time.
+        self._ranges: deque[RangeSample] = deque(maxlen=_RANGE_HISTORY)
         self._last_forward: RangeSample | None = None
         self._motion = _Motion()
         self._u_prev = np.zeros(4)
@@ -251,7 +259,7 @@ class PipeFollower:
     # -- inputs ------------------------------------------------------------------------------
     def on_range(self, sample: RangeSample) -> None:
         """A parsed echo sounder sample (range along the beam, or no echo)."""
-        self._last_range = sample
+        self._ranges.append(sample)
         if self.config.autopilot.distance_sensor and self.link.connected:
             # ArduSub's MAVLink rangefinder (RNGFND1_TYPE = 10, orientation 25).
             self.link.send_distance_sensor(
@@ -435,8 +443,10 @@ class PipeFollower:
         return prof.depth_m - depth, prof.grade
 
     def _fresh_range_m(self, t_s: float) -> float | None:
-        s = self._last_range
-        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5:
+        """The range of the echo sample nearest ``t_s`` (a capture time), m; None when that
+        sample had no echo or is more than :data:`_RANGE_MAX_AGE_S` away from ``t_s``."""
+        s = min(self._ranges, key=lambda r: abs(r.t_s - t_s), default=None)
+        if s is None or s.range_m is None or abs(t_s - s.t_s) > _RANGE_MAX_AGE_S:
             return None
         return s.range_m
 

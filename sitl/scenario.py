@@ -137,6 +137,9 @@ class SensorsSpec:
     echosounder_no_echo: Literal["zero", "max"] = key("zero", "what it outputs with no echo")
     forward_echosounder: bool = key(True, "fit a forward-looking echo sounder as well")
     imu_rate_hz: float = key(40.0, "VN-100 $VNYMR output rate, Hz", 1.0, 400.0)
+    camera_latency_s: float = key(
+        0.1, "time from a camera frame's capture to its delivery to the companion, s", 0.0, 1.0
+    )
 
 
 @dataclass(frozen=True, slots=True)

@@ -100,7 +100,9 @@ class StepOutput:
     :param echo_bytes: serial bytes of the down-looking echo sounder.
     :param forward_echo_bytes: serial bytes of the forward-looking echo sounder (issue 3).
     :param imu_bytes: serial bytes of the IMU (VN-100 ``$VNYMR``, issue 3).
-    :param frames: camera frames captured during the step, by camera name.
+    :param frames: camera frames delivered at the end of the step, by camera name: captured
+        ``scenario.sensors.camera_latency_s`` earlier (each frame's ``t_s`` is its capture time).
+    :param frame_truth: the ground truth at those frames' capture time (None without frames).
     """
 
     t_s: float
@@ -108,20 +110,39 @@ class StepOutput:
     forward_echo_bytes: bytes = b""
     imu_bytes: bytes = b""
     frames: dict[str, RenderedFrame] = field(default_factory=dict)
+    frame_truth: Truth | None = None
 
 
-def default_render_workers(n_cameras: int) -> int:
-    """Camera worker processes to use by default (see :class:`Simulator`): one per camera after
-    the first, and no more than the CPUs this process may run on, less the simulator's own
-    (so 0, rendering in this process, on one CPU or with one camera, or where processes
-    cannot fork)."""
+@dataclass(slots=True)
+class _Capture:
+    """Frames captured at one step, on their way to the companion.
+
+    :param frames: by camera name; None while the camera's worker still renders it.
+    """
+
+    deliver_t_s: float
+    truth: Truth
+    frames: dict[str, RenderedFrame | None]
+
+
+def default_render_workers(n_cameras: int, *, pipelined: bool = False) -> int:
+    """Camera worker processes to use by default (see :class:`Simulator`).
+
+    On one CPU, or where processes cannot fork: 0 (render in this process). Otherwise, when
+    frames are delivered with a latency (``pipelined``), one per camera: they render the next
+    frames while this process runs the companion on the last ones. Without a latency, one per
+    camera after the first, and no more than the CPUs less this process's own: this process
+    renders the first camera meanwhile.
+    """
     if not hasattr(os, "fork"):
         return 0
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cpus = os.cpu_count() or 1
-    return max(0, min(n_cameras, cpus) - 1)
+    if cpus < 2:
+        return 0
+    return n_cameras if pipelined else max(0, min(n_cameras, cpus) - 1)
 
 
 _Scene = tuple[float | SeafloorPlane, WaterOptics | None, Lamps | None]
@@ -401,10 +422,13 @@ class Simulator:
         them).
     :raises ValueError: if ``render_workers`` is negative.
 
-    Parallelism is within a frame only: the cameras of one step render at the same time, the
-    worker ones while this process computes the step's echo sounder and IMU output and
-    renders its own. Frame k + 1 cannot start earlier: its pose depends on the control
-    computed from frame k (10 Hz frames and control ticks fall on the same steps).
+    Frames reach the companion ``scenario.sensors.camera_latency_s`` after their capture, as
+    a real camera's do (exposure, transfer, decode): :meth:`step` returns them, with the truth
+    at their capture, at the first step at or after that time. That is also what lets the
+    cameras' workers render frame k + 1 while the companion runs on frame k: with no latency,
+    frame k + 1's pose depends on the control computed from frame k (10 Hz frames and control
+    ticks fall on the same steps), so the cameras of one step can only render at the same time
+    as each other and as this process's echo sounder and IMU output.
     """
 
     def __init__(
@@ -419,8 +443,11 @@ class Simulator:
         physics_dt_s: float = 0.02,
         render_workers: int | None = None,
     ) -> None:
-        n_workers = default_render_workers(len(cameras)) if render_workers is None else int(
-            render_workers
+        self.camera_latency_s = float(scenario.sensors.camera_latency_s)
+        n_workers = (
+            default_render_workers(len(cameras), pipelined=self.camera_latency_s > 0.0)
+            if render_workers is None
+            else int(render_workers)
         )
         if n_workers < 0:
             raise ValueError(f"render_workers must be >= 0, got {render_workers}")
@@ -491,6 +518,7 @@ class Simulator:
         names = [c.name for c in cameras]
         self._remote = frozenset(names[len(names) - min(n_workers, len(names)) :])
         self._workers: dict[str, CameraWorker] = {}
+        self._captures: list[_Capture] = []  # oldest first
         self._closed = False
         self._cv2_threads: int | None = None  # this process's OpenCV threads before workers
 
@@ -503,6 +531,7 @@ class Simulator:
         """Stop the camera workers and wait for them (idempotent). A closed simulator does not
         step."""
         self._closed = True
+        self._captures = []
         workers, self._workers = self._workers, {}
         for worker in workers.values():
             worker.close()
@@ -570,34 +599,75 @@ class Simulator:
         self.vehicle.step(self.dt_s, self._demand, np.array([n, e, 0.0]))
         t = self.clock.advance(self.dt_s)
         out = StepOutput(t)
-        st = self.vehicle.state
-        R = st.R_world_body
+        try:
+            self._capture(out, t)
+            self._deliver(out, t)
+        except BaseException:
+            if self._remote:  # a frame may be left pending: the workers are out of step
+                self.close()
+            raise
+        return out
+
+    def _capture(self, out: StepOutput, t: float) -> None:
+        """Capture the frames due at ``t`` (the worker cameras' first, so that they render
+        while this process works) and the step's echo sounder and IMU output."""
         due = self._frames_due(t)
         if not due:
             self._step_sensors(out, t)
-            return out
+            return
+        st = self.vehicle.state
+        R = st.R_world_body
         # The riser moves: cylinders are per frame time.
         cylinders = self._frame_cylinders(t)
         scene = (self.seafloor_plane, self.water_optics, self.lamps)
         remote = [name for name in due if name in self._remote]
-        frames: dict[str, RenderedFrame] = {}
+        for name in remote:
+            self._collect_pending(name)  # a worker holds one frame at a time
+            arrays = self.cameras[name].cylinder_arrays(cylinders)
+            self._worker(name).submit(t, R, st.position_ned_m, arrays, scene)
+        capture = _Capture(t + self.camera_latency_s, self.truth(), {})
+        self._step_sensors(out, t)
+        for name in due:
+            capture.frames[name] = (
+                None
+                if name in self._remote
+                else self.cameras[name].render(t, R, st.position_ned_m, cylinders, *scene)
+            )
+        self._captures.append(capture)
+
+    def _collect_pending(self, name: str) -> None:
+        """Collect the frame ``name``'s worker renders, into the capture it belongs to."""
+        for capture in self._captures:
+            if name in capture.frames and capture.frames[name] is None:
+                capture.frames[name] = self._workers[name].collect()
+
+    def _deliver(self, out: StepOutput, t: float) -> None:
+        """Hand over the oldest capture whose latency has passed (its frames in camera order)."""
+        if not self._captures or self._captures[0].deliver_t_s > t + 1e-9:
+            return
+        out.frames, out.frame_truth = self._pop_capture()
+
+    def _pop_capture(self) -> tuple[dict[str, RenderedFrame], Truth]:
+        capture = self._captures.pop(0)
+        for name, frame in capture.frames.items():
+            if frame is None:
+                capture.frames[name] = self._workers[name].collect()
+        return {n: f for n, f in capture.frames.items() if f is not None}, capture.truth
+
+    def flush_frames(self) -> list[tuple[dict[str, RenderedFrame], Truth]]:
+        """The frames still on their way (captured less than the latency ago), oldest first,
+        each with the truth at its capture: what a run that ends now has captured but not yet
+        delivered.
+
+        :raises RuntimeError: if a camera worker failed (the simulator is then closed).
+        """
+        out = []
         try:
-            for name in remote:  # first, so that they render while this process works
-                arrays = self.cameras[name].cylinder_arrays(cylinders)
-                self._worker(name).submit(t, R, st.position_ned_m, arrays, scene)
-            self._step_sensors(out, t)
-            for name in due:
-                if name not in self._remote:
-                    frames[name] = self.cameras[name].render(
-                        t, R, st.position_ned_m, cylinders, *scene
-                    )
-            for name in remote:
-                frames[name] = self._workers[name].collect()
+            while self._captures:
+                out.append(self._pop_capture())
         except BaseException:
-            if remote:  # a frame may be left pending: the workers are out of step
-                self.close()
+            self.close()
             raise
-        out.frames = {name: frames[name] for name in due}  # in camera order
         return out
 
     def _frames_due(self, t: float) -> list[str]:

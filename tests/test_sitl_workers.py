@@ -8,6 +8,7 @@ on an exception and when dropped; a failure in a worker is raised here.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import os
 import signal
@@ -34,9 +35,22 @@ RIG = load_rig(DEFAULT_RIG_PATH)
 ECHO = EchoMount(RIG.echosounder.position_m, RIG.echosounder.rpy_deg) if RIG.echosounder else None
 
 
-def make_sim(scenario: str, workers: int, seed: int = 5) -> Simulator:
-    return Simulator(load_scenario(scenario), camera_specs(RIG, 10.0), ECHO, BytePipe.pair()[0],
-                     seed=seed, render_workers=workers)
+def make_sim(
+    scenario: str, workers: int, seed: int = 5, latency_s: float | None = None
+) -> Simulator:
+    """The built-in ``scenario`` (with ``latency_s`` as its camera latency, if given)."""
+    s = load_scenario(scenario)
+    if latency_s is not None:
+        s = dataclasses.replace(
+            s, sensors=dataclasses.replace(s.sensors, camera_latency_s=latency_s)
+        )
+    return Simulator(s, camera_specs(RIG, 10.0), ECHO, BytePipe.pair()[0], seed=seed,
+                     render_workers=workers)
+
+
+def delivered_pairs(latency_s: float, duration_s: float) -> int:
+    """Frame pairs captured at k / 10 s whose latency has passed by ``duration_s``."""
+    return sum(1 for k in range(1, 1000) if k / 10 + latency_s <= duration_s + 1e-9)
 
 
 def reaped(pid: int) -> bool:
@@ -95,13 +109,17 @@ def assert_same_run(
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_curved_frames_and_truth_are_bit_identical_to_the_serial_path(workers: int) -> None:
-    steps = 150  # 3 s: 30 frames per camera
+    steps = 150  # 3 s: 30 frames captured per camera
     with make_sim("curved", 0) as sim:
+        latency_s = sim.camera_latency_s
         serial = fly(sim, steps)
     with make_sim("curved", workers) as sim:
         assert sim.render_workers == workers
         parallel = fly(sim, steps)
-    assert assert_same_run(serial, parallel) == 60
+    # Captured at k / 10 s; the ones whose latency has not passed by 3 s are still in flight.
+    delivered = delivered_pairs(latency_s, 3.0)
+    assert delivered < 30  # the default latency holds frames back
+    assert assert_same_run(serial, parallel) == 2 * delivered
     assert any(out.frames["left"].truth.visible_px > 0 for out, _ in serial if out.frames)
 
 
@@ -111,7 +129,7 @@ def test_a_swaying_riser_sends_its_moving_cylinders_every_frame() -> None:
         serial = fly(sim, steps)
     with make_sim("riser", 1, seed=2) as sim:
         parallel = fly(sim, steps)
-    assert assert_same_run(serial, parallel) == 20
+    assert assert_same_run(serial, parallel) == 2 * delivered_pairs(sim.camera_latency_s, 1.0)
 
 
 def test_workers_are_reaped_on_close_and_on_an_exception() -> None:
@@ -167,7 +185,8 @@ def test_a_dropped_worker_is_reaped() -> None:
 
 
 def test_a_failure_in_a_worker_is_raised_here() -> None:
-    with make_sim("straight", 1) as sim:
+    # Without a latency no frame is left rendering after a step: the worker is free to test.
+    with make_sim("straight", 1, latency_s=0.0) as sim:
         while not sim.step().frames:
             pass
         worker = sim._workers["right"]
@@ -220,11 +239,43 @@ def test_a_camera_worker_renders_what_its_camera_would() -> None:
     there.close()  # idempotent
 
 
+@pytest.mark.parametrize(("latency_s", "workers"), [(0.0, 0), (0.1, 0), (0.1, 2), (0.25, 2)])
+def test_frames_arrive_their_latency_after_capture_with_the_truth_at_capture(
+    latency_s: float, workers: int
+) -> None:
+    """The simulator's own truth, recorded every step, is the reference: a frame delivered at
+    t carries the capture time t - latency and the vehicle's state then (0.25 s: more than a
+    frame period, so two captures are in flight at once)."""
+    truth_at: dict[float, Truth] = {}
+    deliveries = []
+    with make_sim("curved", workers, latency_s=latency_s) as sim:
+        assert sim.camera_latency_s == latency_s
+        for _ in range(60):  # 1.2 s
+            out = sim.step()
+            truth_at[round(out.t_s, 6)] = sim.truth()
+            if out.frames:
+                deliveries.append(out)
+    captures = [round(0.1 * k, 6) for k in range(1, 13) if 0.1 * k + latency_s <= 1.2 + 1e-9]
+    assert [round(next(iter(d.frames.values())).t_s, 6) for d in deliveries] == captures
+    for d in deliveries:
+        assert list(d.frames) == ["left", "right"]
+        t_capture = round(d.frames["left"].t_s, 6)
+        assert d.frames["right"].t_s == d.frames["left"].t_s
+        assert d.t_s == pytest.approx(t_capture + latency_s, abs=0.011)
+        assert d.frame_truth is not None and round(d.frame_truth.t_s, 6) == t_capture
+        reference = truth_at[t_capture]
+        assert np.array_equal(d.frame_truth.position_ned_m, reference.position_ned_m)
+        assert d.frame_truth.cross_track_m == reference.cross_track_m
+
+
 def test_worker_counts() -> None:
     assert default_render_workers(0) == 0
     assert default_render_workers(1) == 0  # one camera: nothing to overlap
     cpus = len(os.sched_getaffinity(0))
     assert default_render_workers(2) == (1 if cpus >= 2 else 0)
+    # With a latency the cameras render the next frames while the companion runs: all remote.
+    assert default_render_workers(2, pipelined=True) == (2 if cpus >= 2 else 0)
+    assert default_render_workers(1, pipelined=True) == (1 if cpus >= 2 else 0)
     assert default_render_workers(8) <= max(0, cpus - 1)
     assert make_sim("straight", 0).render_workers == 0
     assert make_sim("straight", 5).render_workers == 2  # one per camera at most

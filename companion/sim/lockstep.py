@@ -27,7 +27,7 @@ from companion.follower import FrameResult, PipeFollower
 from companion.geometry.lines import PipeLine
 from companion.geometry.rig import Rig
 from drivers.echosounder import NoEchoPolicy, TritechFramer
-from sitl.camera import SimCameraSpec
+from sitl.camera import RenderedFrame, SimCameraSpec
 from sitl.scenario import Scenario
 from sitl.simulator import EchoMount, Simulator, Truth
 from sitl.truth import TruthRecorder
@@ -247,6 +247,18 @@ def _fly(
             cached[:] = [(t_s, sim.truth())]
         return cached[0][1]
 
+    def on_frames(frames: dict[str, RenderedFrame], captured: Truth, t_s: float) -> None:
+        # Frames arrive the scenario's camera latency after their capture; the follower and
+        # the scoring take them at their capture time.
+        link.poll()
+        if captured.t_s == t_s:
+            cached[:] = [(t_s, captured)]
+        result = follower.on_frames(captured.t_s, {n: f.image for n, f in frames.items()})
+        visible = {n: f.truth.visible_px >= VISIBLE_MIN_PX for n, f in frames.items()}
+        run.frames.append(_score_frame(result, _truth_at_x1(sim, captured), visible))
+        if recorder is not None:
+            recorder.write(captured, frames)
+
     scripted = sorted(operator, key=lambda item: item[0])
     wall0 = time.perf_counter()
     while sim.t_s < duration_s - 1e-9:
@@ -260,14 +272,8 @@ def _fly(
         if out.forward_echo_bytes:
             for sample in forward_framer.data_received(out.forward_echo_bytes, t):
                 follower.on_forward_range(sample)
-        if out.frames:
-            link.poll()
-            result = follower.on_frames(t, {n: f.image for n, f in out.frames.items()})
-            visible = {n: f.truth.visible_px >= VISIBLE_MIN_PX for n, f in out.frames.items()}
-            truth = truth_now(t)
-            run.frames.append(_score_frame(result, _truth_at_x1(sim, truth), visible))
-            if recorder is not None:
-                recorder.write(truth, out.frames)
+        if out.frames and out.frame_truth is not None:
+            on_frames(out.frames, out.frame_truth, t)
         if t + 1e-9 >= next_control:
             next_control += control_dt
             ctl = follower.control_tick(t)
@@ -299,6 +305,10 @@ def _fly(
             )
             if progress is not None:
                 progress(t)
+    # The frames captured in the run's last latency: the service still sees them (a run of
+    # D s holds D * rate frames), no control acts on them.
+    for frames, captured in sim.flush_frames():
+        on_frames(frames, captured, sim.t_s)
     run.wall_time_s = time.perf_counter() - wall0
     if recorder is not None:
         recorder.close()
