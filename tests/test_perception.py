@@ -10,7 +10,7 @@ import pytest
 
 from companion.geometry.rig import DEFAULT_RIG_PATH, load_rig
 from companion.perception import PipetrackDetector
-from companion.perception.pipetrack import _trim_caps
+from companion.perception.pipetrack import _edge_snr, _trim_caps
 from companion.sim.lockstep import camera_specs
 from sitl.camera import Cylinder, SimCamera
 from sitl.frames import R_from_rpy
@@ -431,3 +431,113 @@ def test_blob_end_caps_are_trimmed_but_not_where_the_blob_meets_the_border():
     # With the blob's top on the first scan line (the image border), nothing is trimmed there.
     lo_b, _, rows_b = _trim_caps(lo, hi, rows - 20.0, 640.0, last_row=100.0)
     assert len(rows_b) == len(rows)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_edge_snr_is_the_step_over_the_floors_gradient_noise(seed):
+    """A grey band (step ``A`` levels between pixel columns, so both edges sit at x.5) on a
+    floor of white noise ``sigma``. Worked by hand for the gradient kernel [-1 -2 0 2 1] / 4
+    summed over four rows and read half-way between two pixel centres: the step gives
+    4 * 0.75 A = 3 A, the noise 2 * sqrt(28) / 8 sigma = 1.3229 sigma (the weights sum to
+    one on equal channels), so the SNR is 2.268 A / sigma."""
+    rng = np.random.default_rng(seed)
+    h, w = 480, 640
+    a, sigma = 12.0, 4.0
+    img = np.full((h, w), 100.0)
+    img[:, 300:340] += a  # low-side edge between columns 299 and 300, high side 339 / 340
+    img = np.clip(np.round(img + rng.normal(0.0, sigma, img.shape)), 0, 255).astype(np.uint8)
+    bgr = np.repeat(img[..., None], 3, axis=2)
+    rows = np.arange(8.0, 472.0, 4.0)
+    lo, hi = (rows, np.full(len(rows), 299.5)), (rows, np.full(len(rows), 339.5))
+    weights = np.full(3, 1.0 / 3.0)
+    expected = 3.0 * a / (2.0 * math.sqrt(28.0) / 8.0 * math.hypot(sigma, 1.0 / math.sqrt(12)))
+    assert _edge_snr(bgr, True, weights, lo, hi) == pytest.approx(expected, rel=0.25)
+    # Half the step, half the SNR (the noise is the same); no step, none.
+    img2 = np.where(bgr > 0, bgr, 0).astype(np.int16)
+    img2[:, 300:340] -= int(a / 2)
+    half = _edge_snr(np.clip(img2, 0, 255).astype(np.uint8), True, weights, lo, hi)
+    assert half == pytest.approx(expected / 2.0, rel=0.3)
+    flat = np.clip(np.round(100.0 + rng.normal(0.0, sigma, (h, w, 1))), 0, 255)
+    assert abs(_edge_snr(np.repeat(flat, 3, axis=2).astype(np.uint8), True, weights, lo, hi)) < 1.0
+
+
+def _rippled_floor(
+    rng: np.random.Generator, ripple: float, pipe: bool = True
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Sand ripples (crests 40 px apart, slightly oblique, ``ripple`` of the floor's level)
+    and fine texture, with (``pipe``) a plain band 70 px wide of the floor's colour 1.7 times
+    brighter, sharp edges at u = 250 + 0.1 v and that + 70 (raw pixels, no camera model).
+    Returns the image and the two edges' u(v)."""
+    h, w = 480, 640
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    tex = (1.0 + ripple * np.sin(2.0 * np.pi * (vv + 0.15 * uu) / 40.0)
+           + 0.08 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 2.0))
+    floor = np.array([120.0, 150.0, 110.0])
+    left_u, right_u = 250.0 + 0.1 * vv, 320.0 + 0.1 * vv
+    inside = (uu > left_u) & (uu < right_u) & pipe
+    img = np.where(inside[..., None], 1.7 * floor, floor * tex[..., None])
+    img = np.clip(img + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
+def _edges_on(det, truth_u: tuple[np.ndarray, np.ndarray]) -> None:
+    for _, err in _polyline_errors(det, truth_u):
+        assert np.median(err) < 0.7 and np.percentile(err, 95) < 1.5
+
+
+def test_a_plain_pipe_on_a_strongly_rippled_floor_is_confident_and_ripples_alone_are_none():
+    """The ripples spread the whole floor's colour so wide that the pipe's mean colour is
+    only a few of its standard deviations out (the segmentation's contrast is low), but its
+    edges stand far out of the gradient noise of the floor beside them: the detection clears
+    the service's 0.4 gate, on the true edges. The same floor without the pipe gives none."""
+    gate = 0.4  # [perception] min_confidence's default
+    for seed in (0, 1, 2):
+        img, truth = _rippled_floor(np.random.default_rng(seed), 0.2)
+        det = PipetrackDetector().detect(img)
+        assert det is not None and det.confidence >= gate
+        _edges_on(det, truth)
+        empty, _ = _rippled_floor(np.random.default_rng(seed), 0.2, pipe=False)
+        assert PipetrackDetector().detect(empty) is None
+
+
+def test_a_followed_pipe_is_kept_when_the_periodic_segmentation_misses_it():
+    """Ripples grow stronger than the segmentation can see through (a fresh detector finds
+    nothing), while the pipe stays plain: the detector that has been following it still
+    reports it, on the true edges, although every frame is a periodic re-segmentation
+    (``full_every=0``); once the pipe is gone, none."""
+    det_seq = _CountingDetector(full_every=0)
+    img, truth = _rippled_floor(np.random.default_rng(4), 0.05)
+    first = det_seq.detect(img)
+    assert first is not None
+    _edges_on(first, truth)
+    for seed in (5, 6, 7):
+        img, truth = _rippled_floor(np.random.default_rng(seed), 0.3)
+        assert PipetrackDetector().detect(img) is None
+        det = det_seq.detect(img)
+        assert det is not None
+        _edges_on(det, truth)
+    assert det_seq.full_passes == 4  # the segmentation still ran on every frame
+    empty, _ = _rippled_floor(np.random.default_rng(8), 0.3, pipe=False)
+    assert det_seq.detect(empty) is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_band_a_quarter_of_the_frame_wide_is_not_taken_for_the_background(seed):
+    """A band 170 px wide (over a quarter of the 640 px frame: a riser close to the narrow
+    camera) of the floor's own colour, 1.5 times brighter, slanting 0.15 px per row: wider
+    than the default background median can see past (the fit follows it and nothing
+    segments), so the segmentation is run again with the wider one; both edges are found
+    on the true edges (raw pixels, no camera model)."""
+    rng = np.random.default_rng(seed)
+    h, w = 480, 640
+    texture = 1.0 + 0.06 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u = 120.0 + 0.15 * vv
+    right_u = left_u + 170.0
+    floor = np.array([90.0, 120.0, 80.0])
+    inside = ((uu > left_u) & (uu < right_u))[..., None]
+    img = np.where(inside, 1.5 * floor, floor) * texture[..., None]
+    img = np.clip(img + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    det = PipetrackDetector().detect(img)
+    assert det is not None
+    _edges_on(det, (left_u[:, 0], right_u[:, 0]))

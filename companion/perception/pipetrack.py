@@ -31,7 +31,13 @@
 
 Frame to frame, the previous frame's edges, moved as they moved the frame before, are searched
 for on a few scan lines, shifted by the offset found there, and refined (steps 4 and 5 only);
-the whole-image segmentation runs when that fails its checks and every ``full_every`` frames.
+the whole-image segmentation runs when that fails its checks and every ``full_every`` frames
+(when that periodic segmentation finds nothing, the followed pipe is still looked for).
+
+The confidence is the line fits' quality times a contrast in [0, 1]: the segmentation's (the
+blob's colour against the whole floor's texture), or the edges' own when higher (their step
+over the gradient noise of the floor next to them, :func:`_edge_snr`: a rippled, lamp-lit
+floor spreads the whole image's colour statistics, not a plain pipe's edges).
 """
 
 from __future__ import annotations
@@ -172,8 +178,9 @@ class PipetrackDetector(Detector):
         refitted on its nearest samples.
     :param min_confidence: detections less confident than this (see :meth:`detect`) are
         reported as none.
-    :param full_every: while a pipe is in view, the whole-image segmentation still runs at
-        least every this many frames (1: every frame, no frame-to-frame reuse).
+    :param full_every: while a pipe is in view, the whole-image segmentation still runs
+        after at most this many frame-to-frame detections (0: on every frame; when it finds
+        nothing, the pipe followed up to then is still looked for frame to frame).
     :param segment_scale: the whole-image segmentation runs at 1 / this of the resolution (1,
         2 or 4); the edges are always refined at full resolution.
     :raises ValueError: for another ``segment_scale``.
@@ -198,6 +205,8 @@ class PipetrackDetector(Detector):
         self.full_every = full_every
         self._prior: _Prior | None = None
         self._since_full = 0
+        # The last whole-image detection was weak (see :meth:`detect`): not followed.
+        self._weak = False
         self._designs: dict[tuple[int, int], NDArray[np.float64]] = {}
         self.camera = camera
         self.straight_tol_px = straight_tol_px
@@ -220,46 +229,83 @@ class PipetrackDetector(Detector):
         bgr: NDArray[np.uint8] = (
             image if image.ndim == 3 else np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
         )
-        det = None
         prior = self._prior
         if prior is not None and self._since_full < self.full_every:
             self._since_full += 1
-            lo, hi = prior.predict(self.step_px)
-            if lo is not None and hi is not None and prior.motion is not None:
-                # Moved as they moved the frame before: usually right there. Held to stricter
-                # checks than after the search (the narrow window would otherwise settle on
-                # whatever step lies in it when the motion changed).
-                det = self._edges(
-                    bgr, prior, lo, hi, previous=prior, min_valid=_PREDICTED_MIN_VALID,
-                    min_fit_quality=prior.fit_quality - _PREDICTED_FIT_SLACK,
-                )
-                if det is not None:
-                    return det
-            if lo is not None and hi is not None:
-                lo, hi = self._moved(bgr, prior, lo, hi)
-                if lo is not None and hi is not None:
-                    det = self._edges(
-                        bgr, prior, lo, hi, previous=prior,
-                        min_fit_quality=prior.fit_quality - _WARM_FIT_SLACK,
-                    )
-                    if det is not None:
-                        return det
-            elif self._one_edge_still(bgr, prior, lo if lo is not None else hi):
+            det, one_edge = self._follow(bgr, prior)
+            if det is not None:
+                return det
+            if one_edge:
                 return None
+            prior = None  # followed and lost: not to be followed again below
         det = self._detect_full(bgr)
+        if (
+            det is None
+            and self._prior is None
+            and prior is not None
+            and prior.tracks is not None
+            and None not in prior.tracks
+            and not self._weak
+        ):
+            # The periodic segmentation found nothing (a pipe whose colour sits inside the
+            # whole floor's texture spread: a rippled, lamp-lit floor) but the pipe followed
+            # up to now may still be there: its edges are held to the frame-to-frame checks.
+            det, _ = self._follow(bgr, prior)
+            if det is not None:
+                self._since_full = 0
+                return det
         # A weak segmentation (a blob diluted by a dark corner, a faint pipe) carries its low
         # contrast into every frame-to-frame detection that follows it: segment the next
         # frame again instead, until the contrast is clear.
-        weak = det is not None and det.confidence < _RESEGMENT_BELOW
-        self._since_full = self.full_every if weak else 0
+        self._weak = det is not None and det.confidence < _RESEGMENT_BELOW
+        self._since_full = self.full_every if self._weak else 0
         return det
+
+    def _follow(self, bgr: NDArray[np.uint8], prior: _Prior) -> tuple[Detection | None, bool]:
+        """The previous frame's edges (``prior``) refined in this image: the detection, or
+        None with whether a one-edge prior's visible edge is still there (the other still
+        out of view: the image has no two-edge detection and needs no segmentation)."""
+        lo, hi = prior.predict(self.step_px)
+        if lo is not None and hi is not None and prior.motion is not None:
+            # Moved as they moved the frame before: usually right there. Held to stricter
+            # checks than after the search (the narrow window would otherwise settle on
+            # whatever step lies in it when the motion changed).
+            det = self._edges(
+                bgr, prior, lo, hi, previous=prior, min_valid=_PREDICTED_MIN_VALID,
+                min_fit_quality=prior.fit_quality - _PREDICTED_FIT_SLACK,
+            )
+            if det is not None:
+                return det, False
+        if lo is not None and hi is not None:
+            lo, hi = self._moved(bgr, prior, lo, hi)
+            if lo is not None and hi is not None:
+                det = self._edges(
+                    bgr, prior, lo, hi, previous=prior,
+                    min_fit_quality=prior.fit_quality - _WARM_FIT_SLACK,
+                )
+                return det, False
+            return None, False
+        return None, self._one_edge_still(bgr, prior, lo if lo is not None else hi)
 
     def reset(self) -> None:
         """Forget the previous frame (the next frame gets the whole-image segmentation)."""
         self._prior = None
+        self._weak = False
 
     def _detect_full(self, bgr: NDArray[np.uint8]) -> Detection | None:
-        previous, self._prior = self._prior, None
+        """The whole-image segmentation (module docstring, steps 1 to 5); when it finds
+        nothing at all, once more with a wider background median (a band too wide for the
+        default one, which the background fit then follows)."""
+        previous = self._prior
+        det = self._segment(bgr, previous, _BG_MEDIAN_CELLS)
+        if det is None and self._prior is None:
+            det = self._segment(bgr, previous, _WIDE_MEDIAN_CELLS)
+        return det
+
+    def _segment(
+        self, bgr: NDArray[np.uint8], previous: _Prior | None, median_cells: int
+    ) -> Detection | None:
+        self._prior = None
         h, w = bgr.shape[:2]
         f = self.segment_scale
         small = np.asarray(
@@ -267,7 +313,7 @@ class PipetrackDetector(Detector):
         )
         # Flat-field: divide out the smooth illumination (attenuation, lamps, vignetting) per
         # channel, so a seafloor texture becomes multiplicative noise around zero.
-        bg = _background(small, self._design(w, h), _GRID)
+        bg = _background(small, self._design(w, h), _GRID, median_cells)
         # (I - bg) / (bg + floor): relative contrast, damped where the image is dark (vignetted
         # corners, far water), where sensor noise would otherwise dominate the ratio.
         # (cv2 arithmetic: the same float32 operations as numpy's, without its temporaries.)
@@ -609,7 +655,15 @@ class PipetrackDetector(Detector):
         centre = _centre(e0, e1)
         # Confidence: straight, well-sampled edges of a blob far outside the floor's texture.
         fit_quality = min(max(1.0 - (r0 + r1) / 4.0, 0.0), 1.0)
-        confidence = fit_quality * prior.contrast
+        # The contrast: the segmentation's (the blob's colour against the whole floor's
+        # texture), or the edges' own against the floor beside them when that is higher (a
+        # rippled, lamp-lit floor has a large texture spread over the image, but a plain pipe's
+        # edges still stand far out of the gradient noise next to them).
+        contrast = prior.contrast
+        if contrast < 1.0:  # (at 1 already, the edges cannot add to it)
+            snr = _edge_snr(bgr, prior.vertical, prior.weights, lo, hi)
+            contrast = max(contrast, min(max((snr - _SNR_ZERO) / _SNR_SPAN, 0.0), 1.0))
+        confidence = fit_quality * contrast
         if confidence < self.min_confidence or fit_quality < min_fit_quality:
             return None
         motion = None
@@ -900,7 +954,10 @@ def _robust_line(
 
 
 def _background(
-    img: NDArray[np.float32], A: NDArray[np.float64], grid: tuple[int, int]
+    img: NDArray[np.float32],
+    A: NDArray[np.float64],
+    grid: tuple[int, int],
+    median_cells: int = 11,  # _BG_MEDIAN_CELLS
 ) -> NDArray[np.float32]:
     """A robust smooth fit of the image's background per channel, evaluated on the image grid.
 
@@ -908,15 +965,16 @@ def _background(
     Blocks far from a running median of the blocks, or far from the median chromaticity,
     start out excluded, then blocks far from the fit in any channel (the pipe, rocks) are
     dropped over up to three reweighting passes, so a wide pipe does not lift the estimate
-    under it.
+    under it. ``median_cells`` (odd) is the size of the first guess's median, in blocks.
     """
     h, w = img.shape[:2]
     gw, gh = grid
     cells = cv2.resize(img, (gw, gh), interpolation=cv2.INTER_AREA).astype(np.float64)
     z = cells.reshape(-1, 3)
-    # First guess of the background: an 11 x 11-block median, which a pipe band narrower
-    # than about a third of the frame cannot move; blocks far from it start out excluded.
-    med = cv2.medianBlur(np.clip(cells, 0, 255).astype(np.uint8), 11).reshape(-1, 3)
+    # First guess of the background: a median over ``median_cells`` blocks square, which a
+    # pipe band narrower than about half that cannot move; blocks far from it start out
+    # excluded.
+    med = cv2.medianBlur(np.clip(cells, 0, 255).astype(np.uint8), median_cells).reshape(-1, 3)
     dev = (np.abs(z - med) / np.maximum(med, 1.0)).max(axis=1)
     keep = dev <= 3.0 * 1.4826 * _median(dev) + 1e-3
     # A pipe as wide as the median window differs from the floor in colour, though.
@@ -997,6 +1055,14 @@ def _floor_whitener(samples: NDArray[Any]) -> NDArray[np.float64] | None:
     return np.asarray((evecs / np.sqrt(evals)).T, dtype=np.float64)
 
 
+#: Edge samples (per edge, at most about) whose steps measure the edge SNR (:func:`_edge_snr`).
+_SNR_SAMPLES = 16
+#: The edge contrast rises from 0 at this edge SNR (a "clear" step of :func:`_refine_core`)
+#: to 1 this much above it. Turbid water's pipe edges measure 1.5 to 4 (at 400 x 300), so the
+#: edge contrast never lifts them past the service's 0.4 gate: their confidence stays the
+#: segmentation's; the rippled floor of ``current`` measures 5.5 to 20.
+_SNR_ZERO = 3.0
+_SNR_SPAN = 4.0
 #: Added to the background level when forming the relative contrast, 8-bit levels.
 _DARK_FLOOR = 16.0
 #: The same as a cv2 scalar for three channels (a bare float would add to the first only).
@@ -1005,6 +1071,14 @@ _DARK_FLOOR_BGR = (_DARK_FLOOR, _DARK_FLOOR, _DARK_FLOOR, 0.0)
 _SMOOTH_PX = 5
 #: Blocks of the background fit (across, down).
 _GRID = (32, 24)
+#: Size of the median (blocks) that seeds the background fit (:func:`_background`) ...
+_BG_MEDIAN_CELLS = 11
+#: ... and its size when the segmentation with :data:`_BG_MEDIAN_CELLS` found nothing: a
+#: band up to about half of it wide cannot move it (with 11, a riser a quarter of the frame
+#: wide on the narrow camera became the background: the fit followed it and nothing
+#: segmented). Not the default: as the first try, 23 cost ``clutter`` 0.3 % edge F1 and
+#: ``slope`` a false positive.
+_WIDE_MEDIAN_CELLS = 23
 #: How many of the largest blobs are tried for the pipe, largest first.
 _BLOBS_TRIED = 3
 #: A whole-image detection less confident than this is segmented again on the next frame.
@@ -1172,6 +1246,46 @@ def _steps_at(
     sign = (0.25 * rising.astype(np.float32))[None, :, None]
     out: NDArray[np.float32] = ((1.0 - frac) * g0 + frac * g1) * sign
     return out
+
+
+def _edge_snr(
+    img: NDArray[np.uint8],
+    vertical: bool,
+    weights: NDArray[np.float64],
+    lo: Track,
+    hi: Track,
+) -> float:
+    """The weaker edge's typical step in its own floor's gradient noise (dimensionless).
+
+    At up to about :data:`_SNR_SAMPLES` of each edge's samples (``lo`` the low-side edge,
+    ``hi`` the high side: scan-line coordinate, position across; full-resolution px), the
+    colour gradient across the edge and at :data:`_CONTINUE_OFF_PX` beyond it (the floor next
+    to the pipe: its ripples, lamp light and marine snow) are taken as in :func:`_steps_at`
+    (four rows summed) and projected on ``weights`` (the channel mix in which the pipe is
+    brighter). An edge's SNR is the median of its steps over the robust spread (1.4826 MAD)
+    of the steps beside it, so a pipe on a rippled floor scores by how its edges stand out
+    of the floor next to them, not by the whole image's texture. Returns the smaller of the
+    two edges' SNR; 0.0 for an edge with fewer than five samples.
+    """
+    parts = []
+    for rising, (rows, pos) in ((1.0, lo), (-1.0, hi)):
+        every = max(1, len(rows) // _SNR_SAMPLES)
+        parts.append((rows[::every], pos[::every], rising))
+    n_lo = len(parts[0][0])
+    if min(n_lo, len(parts[1][0])) < 5:
+        return 0.0
+    g = _steps_at(
+        img, vertical, np.concatenate([parts[0][0], parts[1][0]]),
+        np.concatenate([parts[0][1], parts[1][1]]),
+        np.concatenate([np.full(len(p[0]), p[2]) for p in parts]),
+    ) @ weights.astype(np.float32)  # (1 + offsets, samples)
+    snr = []
+    for sl in (slice(0, n_lo), slice(n_lo, None)):
+        off = g[1:, sl].ravel()
+        centre = float(_median(off))
+        spread = 1.4826 * float(_median(np.abs(off - centre))) + 1e-6
+        snr.append(float(_median(g[0, sl] - centre)) / spread)
+    return min(snr)
 
 
 def _extend(
