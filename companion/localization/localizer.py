@@ -274,23 +274,33 @@ class Localizer:
         return None
 
     def _planes_level(
-        self, name: str, detections: dict[str, Detection | None], R: NDArray[np.float64]
+        self,
+        name: str,
+        detections: dict[str, Detection | None],
+        R: NDArray[np.float64],
+        *,
+        stretches: bool = False,
     ) -> _View:
         """One camera's bisector plane and its two edge planes, in level (built once per
-        :meth:`localize` call)."""
+        :meth:`localize` call), with the edges' stretch planes if ``stretches`` (only the
+        fused bent fit uses them)."""
         cached = self._views.get(name)
-        if cached is not None:
+        if cached is not None and (cached.stretched or not stretches):
             return cached
-        self._views[name] = view = self._build_view(name, detections, R)
+        self._views[name] = view = self._build_view(name, detections, R, stretches)
         return view
 
     def _build_view(
-        self, name: str, detections: dict[str, Detection | None], R: NDArray[np.float64]
+        self,
+        name: str,
+        detections: dict[str, Detection | None],
+        R: NDArray[np.float64],
+        with_stretches: bool,
     ) -> _View:
         cam = self.rig.cameras[name]
         det = detections[name]
         assert det is not None
-        pa, pb, stretches = _edge_planes_body(cam, det)
+        pa, pb, stretches = _edge_planes_body(cam, det, with_stretches=with_stretches)
         mid = np.array([0.5 * (np.array(det.centre.p0_px) + np.array(det.centre.p1_px))])
         bis = bisector_plane(pa, pb, cam.centre_body + cam.ray_body(mid)[0])
         ends = np.array([det.centre.p0_px, det.centre.p1_px], dtype=np.float64)
@@ -322,6 +332,7 @@ class Localizer:
             sigma_rad,
             self.plane_floor_m,
             stretches,
+            with_stretches,
         )
 
     def _stereo(
@@ -435,6 +446,9 @@ class Localizer:
         Starts from the best single method; a solution whose residuals are inconsistent
         with their standard deviations is rejected (:data:`_FUSED_MAX_CHI2_PER_DOF`).
         """
+        # With the stretch planes for the bent fit: built first, the single methods below
+        # reuse these views.
+        views = [self._planes_level(n, detections, R, stretches=True) for n in names]
         singles: dict[str, Localization] = {}
         # Mono-diameter is only the fallback start and check: skipped when stereo works.
         for single in ("stereo", "mono-diameter"):
@@ -446,7 +460,6 @@ class Localizer:
             if loc is not None:
                 singles[single] = loc
                 break
-        views = [self._planes_level(n, detections, R) for n in names]
         # The echo depth rests on a flat-floor model that fails near bends, rocks, free
         # spans and risers; against a solution that does not use it (stereo, else the
         # known diameter) it is an outlier test, not a vote.
@@ -585,10 +598,11 @@ def _edge_rays_body(cam: MountedCamera, edge: EdgeLine) -> NDArray[np.float64]:
 
 
 def _edge_planes_body(
-    cam: MountedCamera, det: Detection
+    cam: MountedCamera, det: Detection, *, with_stretches: bool = True
 ) -> tuple[Plane, Plane, tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
     """Both edge planes of one detection (through the camera centre, in body) and, when
-    every edge is long enough to cut, the planes of :data:`_EDGE_STRETCHES` stretches of
+    ``with_stretches`` and every edge is long enough to cut, the planes of
+    :data:`_EDGE_STRETCHES` stretches of
     each: their unit normals (2 x stretches, 3) and each stretch's first and last ray
     (2 x stretches, 2, 3), body, unoriented; None for the stretches otherwise.
 
@@ -609,7 +623,7 @@ def _edge_planes_body(
         if len(rays) < 2:
             raise DegenerateGeometryError("need at least two rays for a plane")
         whole.append(len(scatters))
-        if len(rays) < _EDGE_STRETCHES * _MIN_STRETCH_SAMPLES:
+        if not with_stretches or len(rays) < _EDGE_STRETCHES * _MIN_STRETCH_SAMPLES:
             scatters.append(rays.T @ rays)
             continue
         # In order along the edge, whatever order the detector reported its samples in.
@@ -721,8 +735,11 @@ class _View:
     sigma_rad: float
     floor_m: float
     #: The edges' stretches (:func:`_edge_planes_body`) in level: unit normals oriented
-    #: with the pipe on their positive side, and end rays; None when an edge is too short.
+    #: with the pipe on their positive side, and end rays; None when an edge is too short
+    #: or they were not asked for.
     stretches: tuple[NDArray[np.float64], NDArray[np.float64]] | None
+    #: Whether the stretches were asked for (None then means an edge is too short).
+    stretched: bool
 
     def constraints(self, line: PipeLine, kind: str) -> list[AxisConstraint]:
         """``"plane"``: the bisector; ``"tangent"``: both edge planes; near ``line``."""
