@@ -278,14 +278,16 @@ class PipeFollower:
         """How far the vehicle may still advance: the forward range less the minimum clearance
         ahead (inf without a fresh echo, or when the echo comes from the followed target
         itself: :meth:`_classify_forward`)."""
-        s = self._last_forward
-        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5 or self._forward_is_target:
+        r = self._fresh_forward_m(t_s)
+        if r is None or self._forward_is_target:
             return math.inf
-        return max(0.0, s.range_m - self.config.guidance.min_forward_clearance_m)
+        return max(0.0, r - self.config.guidance.min_forward_clearance_m)
 
     def _fresh_forward_m(self, t_s: float) -> float | None:
+        """The forward sounder's last range, m; None without an echo or when it is more than
+        :data:`_RANGE_MAX_AGE_S` away from ``t_s``."""
         s = self._last_forward
-        if s is None or s.range_m is None or abs(t_s - s.t_s) > 0.5:
+        if s is None or s.range_m is None or abs(t_s - s.t_s) > _RANGE_MAX_AGE_S:
             return None
         return s.range_m
 
@@ -410,14 +412,9 @@ class PipeFollower:
         self._echo_on_riser = False
         if echo is not None and mount is not None and h_now > 0.05:
             origin = R @ mount.position
-            point, axis = self._axis_for_ranges(
-                line, h_now, prof.grade, below_m=(float(origin[0]), float(origin[1]))
+            shift = self._echo_depth_shift_m(
+                echo, origin, R @ mount.axis_body, line, h_now, prof.grade, half
             )
-            shift = depth_shift_for_range_m(
-                echo, origin, cone_rays(R @ mount.axis_body, half), point, axis,
-                self.rig.pipe_radius_m, shift_min_m=0.05 - h_now, shift_max_m=MAX_ECHO_SHIFT_M,
-                tol_m=2e-3,
-            )  # fmt: skip
             # Something on the riser below (its top, a module's nearer top), not the seafloor.
             self._echo_on_riser = shift is not None and -ECHO_ON_RISER_ABOVE_M <= shift <= (
                 ECHO_ON_RISER_BELOW_M
@@ -431,16 +428,37 @@ class PipeFollower:
         fwd = self._fresh_forward_m(t_s)
         h_now = prof.depth_m - depth
         if fwd is not None and self._forward_is_target and h_now > 0.05:
-            point, axis = self._axis_for_ranges(line, h_now, prof.grade, below_m=(0.0, 0.0))
-            shift = depth_shift_for_range_m(
-                fwd, np.zeros(3), cone_rays(R @ FORWARD_BEAM_BODY, half), point, axis,
-                self.rig.pipe_radius_m, shift_min_m=0.05 - h_now, shift_max_m=MAX_ECHO_SHIFT_M,
-                tol_m=2e-3,
-            )  # fmt: skip
+            shift = self._echo_depth_shift_m(
+                fwd, np.zeros(3), R @ FORWARD_BEAM_BODY, line, h_now, prof.grade, half
+            )
             if shift is not None:
                 sigma = FORWARD_ECHO_SIGMA_M + FORWARD_ECHO_SIGMA_PER_M * fwd
                 prof.update_depth(prof.depth_m + shift, sigma)
         return prof.depth_m - depth, prof.grade
+
+    def _echo_depth_shift_m(
+        self,
+        range_m: float,
+        origin_m: NDArray[np.float64],
+        beam_level: NDArray[np.float64],
+        line: PipeLine,
+        h_m: float,
+        grade: float,
+        half_beam_rad: float,
+    ) -> float | None:
+        """How much deeper (m) the riser's top must lie than ``h_m`` below the reference
+        point for a sounder at ``origin_m`` (level) with its beam along ``beam_level`` to
+        return ``range_m`` first; the axis is put right under the sounder, at ``grade``.
+        None when no shift explains the range (:func:`guidance.standoff.depth_shift_for_range_m`).
+        """
+        point, axis = self._axis_for_ranges(
+            line, h_m, grade, below_m=(float(origin_m[0]), float(origin_m[1]))
+        )
+        return depth_shift_for_range_m(
+            range_m, origin_m, cone_rays(beam_level, half_beam_rad), point, axis,
+            self.rig.pipe_radius_m, shift_min_m=0.05 - h_m, shift_max_m=MAX_ECHO_SHIFT_M,
+            tol_m=2e-3,
+        )  # fmt: skip
 
     def _fresh_range_m(self, t_s: float) -> float | None:
         """The range of the echo sample nearest ``t_s`` (a capture time), m; None when that
