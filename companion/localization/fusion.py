@@ -333,13 +333,13 @@ def fit_axis(
         singular normal matrix) or the solution turns perpendicular to level x.
     """
     free_radius = radius_sigma_m is not None
-    curved = curvature_sigma_per_m is not None
-    if curved and not (curvature_sigma_per_m is not None and curvature_sigma_per_m > 0.0):
+    if curvature_sigma_per_m is not None and not curvature_sigma_per_m > 0.0:
         raise ValueError(f"curvature_sigma_per_m must be > 0, got {curvature_sigma_per_m!r}")
+    curved = curvature_sigma_per_m is not None
     layout = _Layout(
         radius=4 if free_radius else None,
         curvature=(5 if free_radius else 4) if curved else None,
-        curvature_sigma_per_m=float(curvature_sigma_per_m) if curved else 1.0,  # type: ignore[arg-type]
+        curvature_sigma_per_m=1.0 if curvature_sigma_per_m is None else curvature_sigma_per_m,
         tangent_x_m=tangent_x_m,
     )
     start = initial.params()
