@@ -33,6 +33,7 @@ conical, marked unverified there.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -93,21 +94,47 @@ def cone_directions(
         raise ValueError(f"n_per_ring must be >= 1, got {n_per_ring!r}")
     if beamwidth_deg == 0.0 or n_rings == 0:
         return k_axis[None, :].copy()
-    w = np.zeros(3)
-    w[int(np.argmin(np.abs(k_axis)))] = 1.0
-    e1 = np.cross(k_axis, w)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(k_axis, e1)
+    # e1 = axis x w (w: the coordinate axis least aligned with the axis), e2 = axis x e1;
+    # in scalars: three-vector numpy calls cost more than the arithmetic.
+    kx, ky, kz = (float(v) for v in k_axis)
+    mags = (abs(kx), abs(ky), abs(kz))
+    i = mags.index(min(mags))
+    if i == 0:  # w = x: axis x x = (0, kz, -ky)
+        ax, ay, az = 0.0, kz, -ky
+    elif i == 1:  # w = y: (-kz, 0, kx)
+        ax, ay, az = -kz, 0.0, kx
+    else:  # w = z: (ky, -kx, 0)
+        ax, ay, az = ky, -kx, 0.0
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / n, ay / n, az / n
+    basis = np.array([
+        [kx, ky, kz],
+        [ax, ay, az],
+        [ky * az - kz * ay, kz * ax - kx * az, kx * ay - ky * ax],
+    ])
+    # Every ping of a sounder has the same cone: only the basis (axis, e1, e2) changes.
+    dirs: NDArray[np.float64] = (
+        _cone_coefficients(float(beamwidth_deg), int(n_rings), int(n_per_ring)) @ basis
+    )
+    return dirs
+
+
+@functools.lru_cache(maxsize=16)
+def _cone_coefficients(beamwidth_deg: float, n_rings: int, n_per_ring: int) -> NDArray[np.float64]:
+    """The rays of :func:`cone_directions` in the basis (axis, e1, e2): shape (1 + n_rings
+    n_per_ring, 3), row 0 the axis (read-only)."""
     half_rad = math.radians(beamwidth_deg) / 2.0
     rings = np.arange(1, n_rings + 1, dtype=np.float64)
     alpha = half_rad * rings / n_rings  # (n_rings,)
     j = np.arange(n_per_ring, dtype=np.float64)
     stagger = math.pi * (n_rings - rings[:, None]) / n_per_ring
     beta = 2.0 * math.pi * j[None, :] / n_per_ring + stagger
-    ca, sa = np.cos(alpha)[:, None, None], np.sin(alpha)[:, None, None]
-    radial = np.cos(beta)[..., None] * e1 + np.sin(beta)[..., None] * e2  # (rings, per, 3)
-    dirs = (ca * k_axis + sa * radial).reshape(-1, 3)
-    return np.vstack([k_axis[None, :], dirs])
+    ca = np.broadcast_to(np.cos(alpha)[:, None], beta.shape)
+    sa = np.sin(alpha)[:, None]
+    ring = np.stack([ca, sa * np.cos(beta), sa * np.sin(beta)], axis=-1).reshape(-1, 3)
+    out = np.vstack([[1.0, 0.0, 0.0], ring])
+    out.flags.writeable = False
+    return out
 
 
 def _check_origin_and_max(origin_ned_m: ArrayLike, max_range_m: float) -> Vec3:

@@ -515,6 +515,7 @@ class Simulator:
         self._demand = np.zeros(4)
         self._static_cylinders: tuple[Cylinder, ...] | None = None
         self._mounts: dict[EchoMount, tuple[Vec, Vec]] = {}
+        self._truth_cache: tuple[tuple[object, ...], Truth] | None = None
         names = [c.name for c in cameras]
         self._remote = frozenset(names[len(names) - min(n_workers, len(names)) :])
         self._workers: dict[str, CameraWorker] = {}
@@ -751,7 +752,21 @@ class Simulator:
         return self._beam_range_m(self.echo_mount, self.clock.t_s)
 
     def truth(self) -> Truth:
-        """Ground truth now (relative to the nearest pipe, the first one if several)."""
+        """Ground truth now (relative to the nearest pipe, the first one if several).
+
+        Computed once per state: a frame's capture and a control tick on the same step share
+        it (the vehicle's state changes only in :meth:`step`, which stores a new position
+        array each time)."""
+        st = self.vehicle.state
+        key = (st.t_s, st.position_ned_m, st.roll_rad, st.pitch_rad, st.yaw_rad)
+        cached = self._truth_cache
+        if cached is not None and cached[0][1] is key[1] and cached[0] == key:
+            return cached[1]
+        truth = self._compute_truth()
+        self._truth_cache = (key, truth)
+        return truth
+
+    def _compute_truth(self) -> Truth:
         st = self.vehicle.state
         pos = st.position_ned_m
         pipe = self.world.target(st.t_s)

@@ -74,3 +74,27 @@ def test_a_range_no_depth_explains_is_degenerate() -> None:
 def test_a_horizontal_camera_plane_is_degenerate() -> None:
     with pytest.raises(DegenerateGeometryError, match="horizontal"):
         solve_axis_depth(1.0, Plane(DOWN, 1.0), ORIGIN, DOWN[None, :], RADIUS_M)
+
+
+@pytest.mark.parametrize("y0_m", [0.05, 0.12, 0.2, 0.35])
+def test_root_matches_a_dense_bisection_across_ray_changes(y0_m: float) -> None:
+    # A full 20 deg cone beside and over the pipe's shoulder: the first return switches
+    # between rays (and between pipe and floor) as the depth changes, so the residual has
+    # kinks. A 200-step bisection of the same residual (one depth per evaluation) is the
+    # reference; the solver's few vectorised rounds must land within a millimetre of it.
+    rays = cone_rays(DOWN, 20.0)
+    plane = _plane(y0_m)
+    z_true = 2.3
+    range_m = float(predicted_range_m(np.array([z_true]), plane, ORIGIN, rays, RADIUS_M)[0])
+
+    def f(z: float) -> float:
+        return float(predicted_range_m(np.array([z]), plane, ORIGIN, rays, RADIUS_M)[0]) - range_m
+
+    lo, hi = z_true - 0.05, z_true + 0.05
+    assert f(lo) < 0.0 < f(hi)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) < 0.0 else (lo, mid)
+    z = solve_axis_depth(range_m, plane, ORIGIN, rays, RADIUS_M, prior_z_m=z_true)
+    assert z == pytest.approx(0.5 * (lo + hi), abs=1e-3)
+    assert z == pytest.approx(z_true, abs=1e-3)

@@ -197,10 +197,7 @@ def _point_and_tangent(
     so that it turns smoothly through a bend sampled as a polyline."""
     import numpy as np
 
-    seg = np.diff(axis_ned_m, axis=0)
-    unit = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
-    vertex = np.vstack([unit[:1], unit[:-1] + unit[1:], unit[-1:]])
-    vertex /= np.maximum(np.linalg.norm(vertex, axis=1, keepdims=True), 1e-12)
+    seg, vertex = _segments_and_vertex_tangents(axis_ned_m)
     s = min(max(s_m, float(arclength_m[0])), float(arclength_m[-1]))
     i = int(np.clip(np.searchsorted(arclength_m, s, side="right") - 1, 0, len(seg) - 1))
     span = float(arclength_m[i + 1] - arclength_m[i])
@@ -208,6 +205,29 @@ def _point_and_tangent(
     point = axis_ned_m[i] + f * seg[i]
     tangent = (1.0 - f) * vertex[i] + f * vertex[i + 1]
     return point, tangent / np.linalg.norm(tangent)
+
+
+#: The last polyline's segments and vertex tangents (a pipe's axis is the same array frame
+#: after frame; a riser's changes with time): the polyline itself, kept so that it is the
+#: same object and not one at a reused address.
+_VERTEX_CACHE: list[tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = []
+
+
+def _segments_and_vertex_tangents(
+    axis_ned_m: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A polyline's segment vectors and its unit vertex tangents (the mean of the adjacent
+    segments' directions; the end segments' at the ends)."""
+    import numpy as np
+
+    if _VERTEX_CACHE and _VERTEX_CACHE[0][0] is axis_ned_m:
+        return _VERTEX_CACHE[0][1], _VERTEX_CACHE[0][2]
+    seg = np.diff(axis_ned_m, axis=0)
+    unit = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
+    vertex = np.vstack([unit[:1], unit[:-1] + unit[1:], unit[-1:]])
+    vertex /= np.maximum(np.linalg.norm(vertex, axis=1, keepdims=True), 1e-12)
+    _VERTEX_CACHE[:] = [(axis_ned_m, seg, vertex)]
+    return seg, vertex
 
 
 class ScenarioPass:

@@ -124,11 +124,14 @@ def solve_axis_depth(
 
 #: Root refinement: rounds of evenly spaced samples across the bracketing interval. Each round
 #: shrinks it by _REFINE_POINTS - 1 with one vectorised evaluation, where bisection would need
-#: one (equally costly: the cost is per call, not per depth) evaluation per halving; four
-#: rounds take the scan's grid step (~8 cm with the default 32 depths) to ~1 um, and the
-#: linear interpolation in the last interval below that.
+#: one (equally costly: the cost is per call, not per depth) evaluation per halving; two
+#: rounds take the scan's grid step (~8 cm with the default 32 depths) to ~0.3 mm, and the
+#: linear interpolation in the last interval is exact where the first return comes from one
+#: surface (floor, pipe top: linear in depth) and within ~0.3 mm across a change of the
+#: returning ray (a kink), far below the sounder's centimetres of noise. (Each round costs
+#: as much as the scan; this runs on every frame with an echo.)
 _REFINE_POINTS = 17
-_REFINE_ROUNDS = 4
+_REFINE_ROUNDS = 2
 
 
 def _sign_changes(f: NDArray[np.float64]) -> NDArray[np.intp]:

@@ -301,10 +301,11 @@ class Localizer:
         det = detections[name]
         assert det is not None
         pa, pb, stretches = _edge_planes_body(cam, det, with_stretches=with_stretches)
-        mid = np.array([0.5 * (np.array(det.centre.p0_px) + np.array(det.centre.p1_px))])
-        bis = bisector_plane(pa, pb, cam.centre_body + cam.ray_body(mid)[0])
         ends = np.array([det.centre.p0_px, det.centre.p1_px], dtype=np.float64)
-        rays = cam.ray_body(ends) @ R.T
+        # The centre line's middle and its two ends, undistorted in one call.
+        body_rays = cam.ray_body(np.vstack([ends.mean(axis=0), ends]))
+        bis = bisector_plane(pa, pb, cam.centre_body + body_rays[0])
+        rays = body_rays[1:] @ R.T
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         centre = R @ cam.centre_body
         # Edge planes oriented with the pipe on their positive side (as the bisector's).
