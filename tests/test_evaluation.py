@@ -23,12 +23,14 @@ import pytest
 
 from companion.evaluation.cli import add_eval_parser
 from companion.evaluation.metrics import (
+    VISIBLE_EDGE_SNR,
     EdgeCounts,
     centreline_deviation_px,
     classify_frame,
     detection_table,
     edge_midline_px,
     edge_scores,
+    edge_step_snr,
     localization_correct,
     match_edge_pixels,
     mean_and_spread,
@@ -544,3 +546,60 @@ def test_eval_bad_inputs(tmp_path: Path, capsys) -> None:  # type: ignore[no-unt
     assert code == 2 and len(err.strip().splitlines()) == 1
     code, _, err = _run(["eval", "--scenario", "straight", "--resolution", "big"], capsys)
     assert code == 2 and "WIDTHxHEIGHT" in err
+
+
+# ------------------------------------------------------------------ edge step SNR
+
+
+def _stripe(contrast: float, noise_std: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A 200 x 120 grey image, a vertical pipe stripe over columns 40..79 ``contrast`` grey
+    levels above a level-100 floor, white Gaussian noise; and the stripe's mask."""
+    rng = np.random.default_rng(seed)
+    clean = np.full((200, 120), 100.0)
+    clean[:, 40:80] += contrast
+    img = np.clip(np.rint(clean + rng.normal(0.0, noise_std, clean.shape)), 0, 255)
+    mask = np.zeros((200, 120), dtype=bool)
+    mask[:, 40:80] = True
+    return img.astype(np.uint8), mask
+
+
+def _left_edge_pixels() -> np.ndarray:
+    v = np.arange(20, 180)
+    return np.column_stack([np.full_like(v, 40), v])
+
+
+def test_edge_step_snr_is_the_step_over_its_standard_error():
+    # Inside and outside the silhouette by 2..5 px (the distance transform's 1-px steps:
+    # columns 41..44 inside, 35..38 outside, 4 columns each) over a 15-row window: 60 pixels a
+    # side, so the step's standard error is noise * sqrt(2 / 60), and a 3-level step in noise
+    # of std 6 reads 3 / (6 sqrt(1 / 30)) = 2.74 on average along the edge.
+    img, mask = _stripe(3.0, 6.0, seed=1)
+    snr = edge_step_snr(img, mask, _left_edge_pixels())
+    expected = 3.0 / (6.0 * math.sqrt(2.0 / 60.0))
+    assert float(np.mean(snr)) == pytest.approx(expected, rel=0.12)
+    # A clear edge shows everywhere; no edge (zero contrast) shows almost nowhere, its
+    # ratio being |N(0, 1)| on average (sqrt(2 / pi)).
+    strong, _ = _stripe(20.0, 6.0, seed=2)
+    assert np.all(edge_step_snr(strong, mask, _left_edge_pixels()) >= VISIBLE_EDGE_SNR)
+    flat, _ = _stripe(0.0, 6.0, seed=3)
+    null = edge_step_snr(flat, mask, _left_edge_pixels())
+    assert float(np.mean(null)) == pytest.approx(math.sqrt(2.0 / math.pi), abs=0.25)
+    assert float(np.mean(null >= VISIBLE_EDGE_SNR)) < 0.05
+
+
+def test_edge_step_snr_takes_the_clearest_colour_channel_and_checks_its_inputs():
+    grey, mask = _stripe(20.0, 4.0, seed=4)
+    # The step only in the red channel: it still shows.
+    bgr = np.dstack([np.full_like(grey, 100), np.full_like(grey, 100), grey])
+    rng = np.random.default_rng(5)
+    bgr[:, :, :2] = np.clip(100 + rng.normal(0, 4.0, (200, 120, 2)), 0, 255).astype(np.uint8)
+    assert np.all(edge_step_snr(bgr, mask, _left_edge_pixels()) >= VISIBLE_EDGE_SNR)
+    # An edge along the image border has nothing beside it to compare: it is not ruled out.
+    edge_mask = np.zeros_like(mask)
+    edge_mask[:, :30] = True
+    border = np.column_stack([np.zeros(10, dtype=np.int64), np.arange(50, 60)])
+    assert np.all(np.isinf(edge_step_snr(grey, edge_mask, border)))
+    with pytest.raises(ValueError, match="mask shape"):
+        edge_step_snr(grey, mask[:-1], _left_edge_pixels())
+    with pytest.raises(ValueError, match="inside the image"):
+        edge_step_snr(grey, mask, np.array([[120, 5]]))

@@ -40,7 +40,9 @@ The ``--json`` object (lengths in m, angles in deg, rates as fractions in [0, 1]
     - ``detection_rate``: per camera, frames with a detection;
     - ``edges``: per camera and ``all``: ``precision``, ``recall``, ``f1``, ``iou``, ``dice``
       (pooled edge pixels), ``f1_mean_per_image``, ``images``, ``detected_px``, ``truth_px``,
-      ``detected_matched_px``, ``truth_matched_px``;
+      ``detected_matched_px``, ``truth_matched_px``, and ``shown`` (not a seed metric: the
+      true edge pixels whose edge shows in the image, ``edge_step_snr >= VISIBLE_EDGE_SNR``:
+      ``truth_px``, ``share``, ``recall`` over them, ``f1`` of that recall with the precision);
     - ``centreline``: per camera and ``all``: ``mean_px``, ``median_px``, ``max_px``,
       ``frames`` (with a deviation), ``visible_frames``, ``vs_projected_axis_mean_px``;
     - ``imu``: ``on`` / ``off``: ``methods``: per method (``stereo``, ``left+echo``,
@@ -137,6 +139,7 @@ def run_eval(
         rig_path=rig_path,
         time_offset_s=time_offset_s,
         camera_clock_offset_s=camera_clock_offset_s,
+        keep_masks=True,  # for how clearly each true edge shows (edges.*.shown)
         progress=None if quiet else _progress("rendered frame"),
     )
     evaluation = evaluate(

@@ -40,6 +40,13 @@ Seed 001 (Ghasemi, Shiri: steel lazy wave riser tracking):
   every detector here that is its own centre line). The deviation is the mean distance, in
   pixels, from the true centre line's samples to the detected line, over the rows (columns)
   that both span.
+
+Not in the seeds: :func:`edge_step_snr`, how clearly each true edge pixel shows in the image
+(the step between the pipe and what lies beside it, over the image noise). Seed 001's edges
+were labelled by hand on real images, so only what a person could see was ever counted; the
+simulator's truth has the whole silhouette, also where turbid water has washed it out. The
+evaluation reports the recall over the pixels where the edge shows (:data:`VISIBLE_EDGE_SNR`)
+beside the recall over all of them, to tell a detector's misses from the water's.
 """
 
 from __future__ import annotations
@@ -54,6 +61,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "DEFAULT_WINDOW_PX",
+    "VISIBLE_EDGE_SNR",
     "EdgeCounts",
     "EdgeScores",
     "MeanSpread",
@@ -63,6 +71,7 @@ __all__ = [
     "detection_table",
     "edge_midline_px",
     "edge_scores",
+    "edge_step_snr",
     "localization_correct",
     "match_edge_pixels",
     "mean_and_spread",
@@ -72,6 +81,10 @@ __all__ = [
 
 #: Half size of seed 001's "small sliding window", px (the paper gives no figure).
 DEFAULT_WINDOW_PX = 2
+
+#: A true edge pixel "shows" when its :func:`edge_step_snr` is at least this: the usual
+#: three standard errors of a detection threshold.
+VISIBLE_EDGE_SNR = 3.0
 
 Outcome = Literal["tp", "fp", "tn", "fn"]
 Pixels = NDArray[np.int64]
@@ -333,6 +346,75 @@ def edge_scores(counts: EdgeCounts) -> EdgeScores:
     dice = (c.detected_matched_px + c.truth_matched_px) / total if total else None
     iou = dice / (2.0 - dice) if dice is not None else None
     return EdgeScores(precision, recall, f1, iou, dice)
+
+
+def edge_step_snr(
+    image: NDArray[np.uint8],
+    mask: NDArray[np.bool_],
+    pixels: Pixels,
+    *,
+    band_px: tuple[float, float] = (2.0, 5.0),
+    window_px: int = 7,
+) -> NDArray[np.float64]:
+    """How clearly the silhouette edge shows at each of ``pixels``: the step between the
+    image's mean inside the silhouette and beside it, near the pixel, in standard errors of
+    the image noise (the largest over the colour channels).
+
+    Near each pixel means within the ``(2 window_px + 1)`` square around it, inside or
+    outside the silhouette by ``band_px`` (from, to) px: the step is measured just off the
+    edge (exact Euclidean distance to the silhouette), where blur and the edge's own
+    anti-aliasing do not reach. The noise is the robust
+    (median absolute deviation) spread of each channel's difference from its 3 x 3 mean over
+    the whole image, scaled to a pixel's standard deviation for white noise; a textured floor
+    adds to it, which only makes the figure conservative. A pixel with no image on one side
+    (an edge along the image border) gets ``inf``: nothing says it does not show.
+
+    :param image: (H, W, 3) BGR or (H, W) grey uint8 image, as the detectors see it.
+    :param mask: (H, W) silhouette of the pipes (the renderer's).
+    :param pixels: (n, 2) integer (u, v) pixels, inside the image.
+    :returns: (n,) signal-to-noise ratios, >= 0.
+    :raises ValueError: for mismatched shapes or pixels outside the image.
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    h, w = img.shape[:2]
+    if np.shape(mask) != (h, w):
+        raise ValueError(f"mask shape {np.shape(mask)} does not match the image's {(h, w)}")
+    px = np.asarray(pixels, dtype=np.int64).reshape(-1, 2)
+    if len(px) == 0:
+        return np.zeros(0)
+    if px.min() < 0 or np.any(px[:, 0] >= w) or np.any(px[:, 1] >= h):
+        raise ValueError("pixels must lie inside the image")
+    m = np.asarray(mask, dtype=np.uint8)
+    d_in = cv2.distanceTransform(m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    lo, hi = band_px
+    inner = ((d_in >= lo) & (d_in <= hi)).astype(np.float32)
+    outer = ((d_out >= lo) & (d_out <= hi)).astype(np.float32)
+    k = (2 * window_px + 1, 2 * window_px + 1)
+
+    def box(a: NDArray[np.float32]) -> NDArray[np.float64]:
+        out = cv2.boxFilter(a, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        return np.asarray(out, dtype=np.float64)
+
+    u, v = px[:, 0], px[:, 1]
+    n_in, n_out = box(inner)[v, u], box(outer)[v, u]
+    best = np.zeros(len(px))
+    for ch in range(img.shape[2]):
+        g = np.ascontiguousarray(img[:, :, ch], dtype=np.float32)
+        resid = g - cv2.blur(g, (3, 3), borderType=cv2.BORDER_REFLECT)
+        med = float(np.median(resid))
+        # A white-noise pixel minus its 3 x 3 mean (itself included) has 8/9 of its variance.
+        sigma = 1.4826 * float(np.median(np.abs(resid - med))) / math.sqrt(8.0 / 9.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = box(g * inner)[v, u] / n_in - box(g * outer)[v, u] / n_out
+            se = max(sigma, 1e-6) * np.sqrt(1.0 / n_in + 1.0 / n_out)
+            best = np.maximum(best, np.abs(step) / se)
+    best[(n_in == 0) | (n_out == 0)] = np.inf
+    return best
 
 
 # --- seed 001, Figure 9: centre line deviation ----------------------------------------------

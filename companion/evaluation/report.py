@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from companion.evaluation.metrics import (
     DEFAULT_WINDOW_PX,
+    VISIBLE_EDGE_SNR,
     EdgeCounts,
     Outcome,
     centreline_deviation_px,
@@ -47,6 +48,7 @@ from companion.evaluation.metrics import (
     detection_table,
     edge_midline_px,
     edge_scores,
+    edge_step_snr,
     localization_correct,
     match_edge_pixels,
     mean_and_spread,
@@ -309,6 +311,9 @@ class _FrameTruth:
     truth: Any  # PipeSummary of the true axis at x = 1 m
     any_visible: bool
     truth_px: dict[str, NDArray[np.int64]]
+    #: The true edge pixels where the edge shows (:func:`edge_step_snr`); None without the
+    #: renderer's masks.
+    truth_shown_px: dict[str, NDArray[np.int64]] | None
     midlines: dict[str, NDArray[np.float64] | None]
     roll_pitch_rad: tuple[float, float]
 
@@ -321,6 +326,8 @@ class _DetectorRun:
     outcomes: dict[str, dict[str, list[Outcome]]]
     either_echo_tp: dict[str, list[bool]]
     counts: dict[str, EdgeCounts]
+    #: Against the true edge pixels that show only (for their recall).
+    counts_shown: dict[str, EdgeCounts]
     f1_per_image: dict[str, list[float]]
     centre_dev: dict[str, list[float | None]]
     axis_dev: dict[str, list[float]]
@@ -363,6 +370,7 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
         outcomes={m: {k: [] for k in METHODS} for m in IMU_MODES},
         either_echo_tp={m: [] for m in IMU_MODES},
         counts={c: EdgeCounts() for c in cams},
+        counts_shown={c: EdgeCounts() for c in cams},
         f1_per_image={c: [] for c in cams},
         centre_dev={c: [] for c in cams},
         axis_dev={c: [] for c in cams},
@@ -382,6 +390,9 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
             if len(det_px) or len(truth_px):
                 cnt = match_edge_pixels(det_px, truth_px, job.window_px)
                 run.counts[c] = run.counts[c] + cnt
+                if ft.truth_shown_px is not None:
+                    shown = match_edge_pixels(det_px, ft.truth_shown_px[c], job.window_px)
+                    run.counts_shown[c] = run.counts_shown[c] + shown
                 if len(truth_px):
                     run.f1_per_image[c].append(edge_scores(cnt).f1 or 0.0)
             dev = None
@@ -476,9 +487,13 @@ def evaluate(
         if s.range_m is not None and s.true_range_m is not None:
             range_err.append(s.range_m - s.true_range_m)
         truth_px, midlines = {}, {}
+        shown: dict[str, NDArray[np.int64]] | None = {} if s.masks is not None else None
         for c in cams:
             pair = s.edges_px.get(c)
             truth_px[c] = _edge_pixels(pair if pair is not None else (), w, h)
+            if shown is not None and s.masks is not None:
+                snr = edge_step_snr(s.images[c], s.masks[c], truth_px[c])
+                shown[c] = truth_px[c][snr >= VISIBLE_EDGE_SNR]
             midlines[c] = (
                 edge_midline_px(pair[0], pair[1])
                 if pair is not None and pair[0] is not None and pair[1] is not None
@@ -486,7 +501,7 @@ def evaluate(
             )
         frames.append(_FrameTruth(
             PipeLine.make(s.truth_point_level_m, s.truth_direction_level).summary_at(1.0),
-            any(vis.values()), truth_px, midlines, imu_rp,
+            any(vis.values()), truth_px, shown, midlines, imu_rp,
         ))
     job = _Job(recording, tuple(frames), window_px, min_conf,
                cfg.localization.min_plane_angle_deg)
@@ -531,10 +546,20 @@ def evaluate(
         run = runs[d]
         edges = {}
         total = EdgeCounts()
+        total_shown = EdgeCounts()
         for c in cams:
             total = total + run.counts[c]
+            total_shown = total_shown + run.counts_shown[c]
         for c, cnt in [*((c, run.counts[c]) for c in cams), ("all", total)]:
             sc = edge_scores(cnt)
+            cs = run.counts_shown[c] if c != "all" else total_shown
+            recall_shown = cs.truth_matched_px / cs.truth_px if cs.truth_px else None
+            f1_shown = (
+                2.0 * sc.precision * recall_shown / (sc.precision + recall_shown)
+                if sc.precision is not None and recall_shown is not None
+                and sc.precision + recall_shown > 0
+                else None
+            )
             per = run.f1_per_image[c] if c != "all" else [f for cc in cams
                                                           for f in run.f1_per_image[cc]]
             edges[c] = {
@@ -543,6 +568,15 @@ def evaluate(
                 "images": len(per), "detected_px": cnt.detected_px, "truth_px": cnt.truth_px,
                 "detected_matched_px": cnt.detected_matched_px,
                 "truth_matched_px": cnt.truth_matched_px,
+                # Not a seed metric: the true edge pixels whose edge shows in the image
+                # (edge_step_snr >= VISIBLE_EDGE_SNR), their share, the recall over them, and
+                # the F1 of that recall with the precision above. None without masks.
+                "shown": None if not recording.has_masks else {
+                    "truth_px": cs.truth_px,
+                    "share": cs.truth_px / cnt.truth_px if cnt.truth_px else None,
+                    "recall": recall_shown,
+                    "f1": f1_shown,
+                },
             }
         centre = {}
         for c in [*cams, "all"]:
@@ -673,6 +707,12 @@ def _done_when(summary: dict[str, Any]) -> list[dict[str, Any]]:
         "tp_of_visible": f"{t2['visible_frames']} frames with the pipe visible",
         "position_mean_m": f"{t1['n']} localized frames",
     }
+    shown = ours["edges"]["all"]["shown"]
+    if shown is not None and shown["share"] is not None:
+        notes["edge_f1"] = (
+            f"{100 * shown['share']:.1f} % of the true edge pixels show in the image; over "
+            f"those, recall {_f(shown['recall'], '.4f')} and F1 {_f(shown['f1'], '.4f')}"
+        )
     out = []
     for goal, key, measured, op, applies in rows:
         target = GOALS[key]
@@ -810,6 +850,20 @@ def format_text(summary: dict[str, Any]) -> str:
               f"{_f(cl['median_px'], '6.2f')} {_f(cl['max_px'], '6.1f')} "
               f"{cl['frames']:3d}/{cl['visible_frames']:<3d} "
               f"{_f(cl['vs_projected_axis_mean_px'], '7.2f')}")
+    if any(dr["edges"]["all"]["shown"] for dr in s["detectors"].values()):
+        w("")
+        w(f"Not a seed metric: the true edge pixels where the edge shows in the image (the step "
+          f"beside the silhouette >= {VISIBLE_EDGE_SNR:g} standard errors of the image noise), "
+          f"their share of all true edge pixels, the recall over them, and its F1 with the "
+          f"precision above (%)")
+        w(f"{'detector':<10} {'camera':<24} {'shown':>6} {'recall':>6} {'F1':>6}")
+        for d, dr in s["detectors"].items():
+            for c in [*cams, "all"]:
+                sh = dr["edges"][c]["shown"]
+                if sh is None:
+                    continue
+                w(f"{d if c == cams[0] else '':<10} {c:<24} {_f(sh['share'], '6.2f', 100.0)} "
+                  f"{_f(sh['recall'], '6.2f', 100.0)} {_f(sh['f1'], '6.2f', 100.0)}")
 
     w("")
     w("Issue 5 done-when, as measured here (pipetrack detector, IMU on, fused; the timing goal "

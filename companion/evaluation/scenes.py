@@ -417,6 +417,11 @@ class Recording:
     def height_px(self) -> int:
         return next(iter(self.rig.cameras.values())).camera.height_px
 
+    @property
+    def has_masks(self) -> bool:
+        """Whether every frame kept the renderer's pipe masks (``record_pass(keep_masks=)``)."""
+        return bool(self.samples) and all(s.masks is not None for s in self.samples)
+
     def visible(self, sample: StereoSample, camera: str) -> bool:
         """Whether ``camera`` sees the target pipe in ``sample``: enough pipe pixels and at
         least one of its silhouette edges in view."""
