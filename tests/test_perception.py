@@ -521,6 +521,32 @@ def test_a_followed_pipe_is_kept_when_the_periodic_segmentation_misses_it():
     assert det_seq.detect(empty) is None
 
 
+class _SegmentCountingDetector(PipetrackDetector):
+    """Counts the segmentation passes inside the whole-image ones (a spy)."""
+
+    segment_passes = 0
+
+    def _segment(self, *args):
+        self.segment_passes += 1
+        return super()._segment(*args)
+
+
+def _wide_band(rng: np.random.Generator, band: bool = True) -> tuple[np.ndarray, tuple]:
+    """A floor with fine texture and (``band``) a band 170 px wide of its colour, 1.5 times
+    brighter, slanting 0.15 px per row (raw pixels, no camera model): the image and the
+    band's two edges' u(v)."""
+    h, w = 480, 640
+    texture = 1.0 + 0.06 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u = 120.0 + 0.15 * vv
+    right_u = left_u + 170.0
+    floor = np.array([90.0, 120.0, 80.0])
+    inside = ((uu > left_u) & (uu < right_u) & band)[..., None]
+    img = np.where(inside, 1.5 * floor, floor) * texture[..., None]
+    img = np.clip(img + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_band_a_quarter_of_the_frame_wide_is_not_taken_for_the_background(seed):
     """A band 170 px wide (over a quarter of the 640 px frame: a riser close to the narrow
@@ -528,16 +554,56 @@ def test_a_band_a_quarter_of_the_frame_wide_is_not_taken_for_the_background(seed
     than the default background median can see past (the fit follows it and nothing
     segments), so the segmentation is run again with the wider one; both edges are found
     on the true edges (raw pixels, no camera model)."""
-    rng = np.random.default_rng(seed)
+    img, truth = _wide_band(np.random.default_rng(seed))
+    det = _SegmentCountingDetector()
+    found = det.detect(img)
+    assert found is not None
+    _edges_on(found, truth)
+    assert det.segment_passes == 2  # the default median, then the wider one
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_floor_without_a_pipe_is_segmented_once(seed):
+    """The same floor without the band: nothing to find, and the wider median's fit ends on
+    the same blocks as the default one's (both exclude nothing a plain floor has), so the
+    segmentation, which would be the same, is not run a second time."""
+    img, _ = _wide_band(np.random.default_rng(seed), band=False)
+    det = _SegmentCountingDetector()
+    assert det.detect(img) is None
+    assert det.segment_passes == 1
+
+
+def _pipe_beside_a_bright_border_strip(
+    rng: np.random.Generator, strip: bool = True
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """A band 60 px wide, 1.6 times the floor's brightness, with edges at u = 300 + 0.1 v and
+    that + 60, and (``strip``) a strip 150 px wide along the left border 2.5 times as bright
+    (raw pixels, no camera model): the image and the band's two edges' u(v)."""
     h, w = 480, 640
     texture = 1.0 + 0.06 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
-    left_u = 120.0 + 0.15 * vv
-    right_u = left_u + 170.0
+    left_u, right_u = 300.0 + 0.1 * vv, 360.0 + 0.1 * vv
     floor = np.array([90.0, 120.0, 80.0])
-    inside = ((uu > left_u) & (uu < right_u))[..., None]
-    img = np.where(inside, 1.5 * floor, floor) * texture[..., None]
+    pipe = ((uu > left_u) & (uu < right_u))[..., None]
+    side = ((uu < 150.0) & strip)[..., None]
+    img = np.where(pipe, 1.6 * floor, np.where(side, 2.5 * floor, floor)) * texture[..., None]
     img = np.clip(img + rng.normal(0.0, 3.0, img.shape), 0, 255).astype(np.uint8)
-    det = PipetrackDetector().detect(img)
-    assert det is not None
-    _edges_on(det, (left_u[:, 0], right_u[:, 0]))
+    return img, (left_u[:, 0], right_u[:, 0])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_followed_pipe_is_kept_when_the_segmentation_finds_one_edge_along_the_border(seed):
+    """A brighter strip along the border, larger than the pipe, takes the segmentation: it
+    has one edge in view (its other side is the border), so a fresh detector reports none.
+    A detector that was following the pipe still reports it, on the true edges, although the
+    frame is a periodic re-segmentation (``full_every=0``)."""
+    det = PipetrackDetector(full_every=0)
+    first_img, truth = _pipe_beside_a_bright_border_strip(np.random.default_rng(seed), False)
+    first = det.detect(first_img)
+    assert first is not None
+    _edges_on(first, truth)
+    img, truth = _pipe_beside_a_bright_border_strip(np.random.default_rng(seed + 10))
+    assert PipetrackDetector().detect(img) is None
+    found = det.detect(img)
+    assert found is not None
+    _edges_on(found, truth)

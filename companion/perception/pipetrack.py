@@ -32,7 +32,8 @@
 Frame to frame, the previous frame's edges, moved as they moved the frame before, are searched
 for on a few scan lines, shifted by the offset found there, and refined (steps 4 and 5 only);
 the whole-image segmentation runs when that fails its checks and every ``full_every`` frames
-(when that periodic segmentation finds nothing, the followed pipe is still looked for).
+(when that periodic segmentation finds nothing, or only one edge of something cut by the
+border, the followed pipe is still looked for).
 
 The confidence is the line fits' quality times a contrast in [0, 1]: the segmentation's (the
 blob's colour against the whole floor's texture), or the edges' own when higher (their step
@@ -180,7 +181,11 @@ class PipetrackDetector(Detector):
         reported as none.
     :param full_every: while a pipe is in view, the whole-image segmentation still runs
         after at most this many frame-to-frame detections (0: on every frame; when it finds
-        nothing, the pipe followed up to then is still looked for frame to frame).
+        nothing, the pipe followed up to then is still looked for frame to frame). It costs
+        about four frame-to-frame detections; 20 (2 s at 10 Hz) rather than 10 cut the
+        detector's CPU time in ``curved`` by about a tenth with the same or better edge F1 in
+        every ``pipetrack eval`` scenario and the same TP/FP (a followed edge keeps the
+        extent found over the frames before, a fresh segmentation's far end is often shorter).
     :param segment_scale: the whole-image segmentation runs at 1 / this of the resolution (1,
         2 or 4); the edges are always refined at full resolution.
     :raises ValueError: for another ``segment_scale``.
@@ -195,7 +200,7 @@ class PipetrackDetector(Detector):
         step_px: int = 4,
         straight_tol_px: float = 0.8,
         min_confidence: float = 0.2,
-        full_every: int = 10,
+        full_every: int = 20,
         segment_scale: int = 2,
     ) -> None:
         if segment_scale not in (1, 2, 4):
@@ -239,17 +244,14 @@ class PipetrackDetector(Detector):
                 return None
             prior = None  # followed and lost: not to be followed again below
         det = self._detect_full(bgr)
-        if (
-            det is None
-            and self._prior is None
-            and prior is not None
-            and prior.tracks is not None
-            and None not in prior.tracks
-            and not self._weak
-        ):
+        if det is None and not _two_edged(self._prior) and _two_edged(prior) and not self._weak:
             # The periodic segmentation found nothing (a pipe whose colour sits inside the
-            # whole floor's texture spread: a rippled, lamp-lit floor) but the pipe followed
-            # up to now may still be there: its edges are held to the frame-to-frame checks.
+            # whole floor's texture spread: a rippled, lamp-lit floor), or only one edge of
+            # something cut by the border (a riser so wide that the background fit follows
+            # it, leaving a strip along the border), but the pipe followed up to now may
+            # still be there: its edges are held to the frame-to-frame checks (failing them,
+            # the segmentation's one-edge prior, if any, stays).
+            assert prior is not None
             det, _ = self._follow(bgr, prior)
             if det is not None:
                 self._since_full = 0
@@ -293,27 +295,47 @@ class PipetrackDetector(Detector):
         self._weak = False
 
     def _detect_full(self, bgr: NDArray[np.uint8]) -> Detection | None:
-        """The whole-image segmentation (module docstring, steps 1 to 5); when it finds
-        nothing at all, once more with a wider background median (a band too wide for the
-        default one, which the background fit then follows)."""
+        """The whole-image segmentation (module docstring, steps 1 to 5); when it finds no
+        two-edge detection (nothing, or one edge along the border), once more with a wider
+        background median (a band too wide for the default one, which the background fit
+        then follows), unless that would fit the same background."""
         previous = self._prior
-        det = self._segment(bgr, previous, _BG_MEDIAN_CELLS)
-        if det is None and self._prior is None:
-            det = self._segment(bgr, previous, _WIDE_MEDIAN_CELLS)
-        return det
-
-    def _segment(
-        self, bgr: NDArray[np.uint8], previous: _Prior | None, median_cells: int
-    ) -> Detection | None:
-        self._prior = None
         h, w = bgr.shape[:2]
         f = self.segment_scale
         small = np.asarray(
             cv2.resize(bgr, (w // f, h // f), interpolation=cv2.INTER_AREA), dtype=np.float32
         )
+        design = self._design(w, h)
+        fit = _background_fit(small, design, _GRID, _BG_MEDIAN_CELLS)
+        det = self._segment(bgr, small, fit, previous)
+        if det is None:
+            # Nothing, or only one edge of something along the border (with a band too wide
+            # for the default median, what the fit leaves is often a strip along the border).
+            wide = _background_fit(small, design, _GRID, _WIDE_MEDIAN_CELLS)
+            # The wider median only seeds the fit: when the fit ends on the same blocks, the
+            # background, and so the whole segmentation, is the same (most frames without a
+            # pipe): not run again.
+            if not np.array_equal(wide.used, fit.used):
+                one_edge = self._prior
+                det = self._segment(bgr, small, wide, previous)
+                if det is None and self._prior is None:
+                    self._prior = one_edge  # the first pass's one-edge prior, if any
+        return det
+
+    def _segment(
+        self,
+        bgr: NDArray[np.uint8],
+        small: NDArray[np.float32],
+        fit: _BackgroundFit,
+        previous: _Prior | None,
+    ) -> Detection | None:
+        """Steps 1 to 5 on ``bgr`` given ``small`` (it at 1 / ``segment_scale``, float32)
+        and the background fitted to it (:func:`_background_fit`)."""
+        self._prior = None
+        f = self.segment_scale
         # Flat-field: divide out the smooth illumination (attenuation, lamps, vignetting) per
         # channel, so a seafloor texture becomes multiplicative noise around zero.
-        bg = _background(small, self._design(w, h), _GRID, median_cells)
+        bg = fit.evaluate(small.shape[1], small.shape[0])
         # (I - bg) / (bg + floor): relative contrast, damped where the image is dark (vignetted
         # corners, far water), where sensor noise would otherwise dominate the ratio.
         # (cv2 arithmetic: the same float32 operations as numpy's, without its temporaries.)
@@ -856,6 +878,11 @@ class PipetrackDetector(Detector):
         return points[inliers], ends, rms, kept_norm
 
 
+def _two_edged(prior: _Prior | None) -> bool:
+    """Whether ``prior`` holds both edges of a pipe (not None, not a one-edge prior)."""
+    return prior is not None and prior.tracks is not None and None not in prior.tracks
+
+
 def _edge_line(
     kept: Points, ends_px: Points, kept_norm: Points | None, seen_px: Points
 ) -> EdgeLine:
@@ -953,13 +980,34 @@ def _robust_line(
     return inliers, p, d, math.sqrt(float(r_in @ r_in) / m)
 
 
-def _background(
+@dataclass(frozen=True, slots=True)
+class _BackgroundFit:
+    """A background fit (:func:`_background_fit`): the coefficients of its design matrix's
+    columns per channel, that design matrix, the shape of the grid of block means it was
+    fitted to ((gh, gw, 3)), and which blocks the final solve used (for one image, the
+    coefficients are a function of these blocks alone)."""
+
+    coef: NDArray[np.float64]
+    design: NDArray[np.float64]
+    cells_shape: tuple[int, ...]
+    used: NDArray[np.bool_]
+
+    def evaluate(self, width_px: int, height_px: int) -> NDArray[np.float32]:
+        """The fit on a ``width_px`` x ``height_px`` image grid (bilinear between the block
+        centres), at least 1.0 (a level to divide by)."""
+        fitted = np.maximum(self.design @ self.coef, 1.0).reshape(self.cells_shape)
+        out = cv2.resize(fitted.astype(np.float32), (width_px, height_px),
+                         interpolation=cv2.INTER_LINEAR)
+        return np.asarray(out, dtype=np.float32)
+
+
+def _background_fit(
     img: NDArray[np.float32],
     A: NDArray[np.float64],
     grid: tuple[int, int],
     median_cells: int = 11,  # _BG_MEDIAN_CELLS
-) -> NDArray[np.float32]:
-    """A robust smooth fit of the image's background per channel, evaluated on the image grid.
+) -> _BackgroundFit:
+    """A robust smooth fit of the image's background per channel.
 
     The fit (design ``A``, see :func:`_poly_design`) runs on a coarse grid of block means.
     Blocks far from a running median of the blocks, or far from the median chromaticity,
@@ -967,7 +1015,6 @@ def _background(
     dropped over up to three reweighting passes, so a wide pipe does not lift the estimate
     under it. ``median_cells`` (odd) is the size of the first guess's median, in blocks.
     """
-    h, w = img.shape[:2]
     gw, gh = grid
     cells = cv2.resize(img, (gw, gh), interpolation=cv2.INTER_AREA).astype(np.float64)
     z = cells.reshape(-1, 3)
@@ -982,9 +1029,11 @@ def _background(
     cdev = np.abs(chroma - _median(chroma)).sum(axis=1)
     keep &= cdev <= 3.0 * 1.4826 * _median(cdev) + 1e-3
     coef = np.zeros((A.shape[1], 3))
+    used = keep
     for _ in range(3):
         if keep.sum() < 2 * A.shape[1]:
             keep = np.ones(len(z), dtype=bool)
+        used = keep
         Ak = A[keep]
         coef = np.linalg.solve(Ak.T @ Ak + 1e-6 * np.eye(A.shape[1]), Ak.T @ z[keep])
         fit = A @ coef
@@ -994,9 +1043,7 @@ def _background(
         if np.array_equal(new, keep):
             break
         keep = new
-    fitted = np.maximum(A @ coef, 1.0).reshape(cells.shape).astype(np.float32)
-    out = cv2.resize(fitted, (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.asarray(out, dtype=np.float32)
+    return _BackgroundFit(coef, A, cells.shape, used)
 
 
 def _poly_design(
@@ -1178,17 +1225,22 @@ def _refine_core(
     c0 = np.round(coarse).astype(np.intp)
     offsets = np.arange(-half_window - 2, half_window + 3)
     lines = np.arange(-half_lines, half_lines + 1)
-    slopes = np.broadcast_to(np.asarray(slope, dtype=np.float64), (len(c0),))
-    shift = np.round(lines[:, None] * slopes[None, :]).astype(np.intp)  # (lines, n)
     # Flat pixel indices of the window on the scan line and its neighbours, gathered in one
     # take (fancy indexing with two index arrays, once per line, cost several times more).
-    cols = c0[None, :, None] + shift[:, :, None] + offsets[None, None, :]
-    cols = np.minimum(np.maximum(cols, 0), w - 1)
-    line = r[None, :, None] + lines[:, None, None]
-    idx = line * W + cols if vertical else cols * W + line  # (lines, n, m)
+    line = r[None, :, None] + lines[:, None, None]  # (lines, n, 1)
+    if np.ndim(slope) == 0 and float(slope) == 0.0:
+        # The same window on every line (most calls): its columns are built once.
+        cols = np.minimum(np.maximum(c0[:, None] + offsets[None, :], 0), w - 1)  # (n, m)
+        idx = line * W + cols[None] if vertical else cols[None] * W + line  # (lines, n, m)
+    else:
+        slopes = np.broadcast_to(np.asarray(slope, dtype=np.float64), (len(c0),))
+        shift = np.round(lines[:, None] * slopes[None, :]).astype(np.intp)  # (lines, n)
+        cols_all = c0[None, :, None] + shift[:, :, None] + offsets[None, None, :]
+        cols_all = np.minimum(np.maximum(cols_all, 0), w - 1)
+        idx = line * W + cols_all if vertical else cols_all * W + line  # (lines, n, m)
+        cols = cols_all[half_lines]
     patch = img.reshape(-1, img.shape[2]).take(idx.reshape(-1), axis=0).astype(np.float32)
     prof = (patch @ weights.astype(np.float32)).reshape(idx.shape).sum(axis=0)
-    cols = cols[half_lines]
     # [1 2 1] / 4 along the row, then the central difference g[u] = I[u + 1] - I[u - 1]: in
     # one, the kernel [-1 -2 0 2 1] / 4.
     g = (prof[:, 4:] - prof[:, :-4]) + 2.0 * (prof[:, 3:-1] - prof[:, 1:-3])
@@ -1461,8 +1513,9 @@ def _clean(rows: Points, pos: Points) -> Track:
     if n < 5:
         return rows, pos
     padded = np.concatenate([pos[:1], pos[:1], pos, pos[-1:], pos[-1:]])
-    windows = np.stack([padded[i : i + n] for i in range(5)])
-    med = np.partition(windows, 2, axis=0)[2]
+    # (a view of the five-sample windows: stacking five copies cost more at these sizes)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 5)  # (n, 5)
+    med = np.partition(windows, 2, axis=1)[:, 2]
     keep = np.abs(pos - med) <= _POLYLINE_TOL_PX
     return rows[keep], pos[keep]
 
