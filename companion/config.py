@@ -338,6 +338,14 @@ class TrackingConfig:
         min=0.0,
         max=45.0,
     )
+    confirm_frames: int = setting(
+        3,
+        doc="A track restarts (after a loss, unless the coasted track agrees, or in place of"
+        " one the measurements keep rejecting) only on this many consecutive measurements that"
+        " agree with each other; 1 restarts on any one.",
+        min=1,
+        max=20,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -424,7 +432,9 @@ class GuidanceConfig:
     max_iter: int = setting(3, doc="Maximum SQP (QP) iterations per control step.", min=1, max=1000)
     max_solve_ms: float = setting(
         20.0,
-        doc="Wall-time bound of one solve [ms] (checked between iterations; not sqpmethod).",
+        doc="Wall-time bound of one solve [ms] (checked between iterations; not sqpmethod;"
+        " not in simulated time: pipetrack sim and replay solve to max_iter, so that their"
+        " runs do not depend on the computer's load).",
         gt=0.0,
         max=1000.0,
     )

@@ -121,9 +121,13 @@ LATERAL_SWEEP_STEP_M = 0.25
 LATERAL_SWEEP_MAX_M = 1.2
 
 
-def build_mpc(g: GuidanceConfig) -> PipeMpc:
+def build_mpc(g: GuidanceConfig, *, realtime: bool = True) -> PipeMpc:
     """The MPC of the ``[guidance]`` table: the identified model at ``1 / rate_hz``, the
-    weights and limits given there, and the rollout compiled and cached when ``compile``."""
+    weights and limits given there, and the rollout compiled and cached when ``compile``.
+
+    :param realtime: bound each solve's wall time by ``max_solve_ms`` (on the vehicle a late
+        setpoint is worse than a less converged one); False leaves only the iteration limit,
+        so that a run in simulated time does not depend on how loaded the computer is."""
     dt_s = 1.0 / g.rate_hz
     r_max = math.radians(g.r_max_degps)
     weights = MpcWeights(
@@ -146,7 +150,9 @@ def build_mpc(g: GuidanceConfig) -> PipeMpc:
         input_moves=None if g.input_moves == 0 else min(g.input_moves, g.horizon),
         solver=g.solver,
         max_iter=g.max_iter,
-        max_wall_time_s=None if g.solver == "sqpmethod" else g.max_solve_ms / 1e3,
+        max_wall_time_s=(
+            None if g.solver == "sqpmethod" or not realtime else g.max_solve_ms / 1e3
+        ),
     )
     hook = None
     if g.compile and g.solver == "gn-qp":
@@ -195,9 +201,13 @@ class PipeFollower:
     :param rig: the sensor rig.
     :param config: the validated service configuration.
     :param link: the autopilot link (any transport).
+    :param realtime: the service runs in real time (see :func:`build_mpc`); False for runs
+        in simulated time (``pipetrack sim``, replay), which then do not depend on the load.
     """
 
-    def __init__(self, rig: Rig, config: ServiceConfig, link: AutopilotLink) -> None:
+    def __init__(
+        self, rig: Rig, config: ServiceConfig, link: AutopilotLink, *, realtime: bool = True
+    ) -> None:
         self.rig = rig
         self.config = config
         self.link = link
@@ -210,9 +220,10 @@ class PipeFollower:
             lost_after_s=tr.lost_after_s,
             process_noise_pos_m=tr.process_noise_pos_m,
             process_noise_angle_rad=math.radians(tr.process_noise_angle_deg),
+            confirm_frames=tr.confirm_frames,
         )
         g = config.guidance
-        self.mpc = build_mpc(g)
+        self.mpc = build_mpc(g, realtime=realtime)
         self.reference = MpcReference(standoff_m=g.standoff_m, speed_mps=g.speed_mps)
         self.behaviour = BehaviourMachine(config.behaviour, g.speed_mps)
         ap = config.autopilot

@@ -409,3 +409,16 @@ def test_riser_standoff_is_held_over_the_buoyancy_modules_by_the_echo_sounders()
     assert summary["standoff_rms_m"] < 0.10
     # It went on along the riser (down from the hog) rather than stopping over the modules.
     assert summary["tracked_length_m"] >= 5.0
+
+
+def test_only_a_realtime_service_bounds_the_mpc_by_wall_time():
+    # On the vehicle a late setpoint is worse than a less converged one: a solve stops at
+    # [guidance] max_solve_ms. In simulated time that bound would make a run depend on how
+    # loaded the computer is (a solve cut short steers differently), so there only max_iter
+    # stops it.
+    from companion.follower import build_mpc
+
+    g = load_service_config(None).guidance
+    assert build_mpc(g).config.max_wall_time_s == pytest.approx(g.max_solve_ms / 1e3)
+    assert build_mpc(g, realtime=False).config.max_wall_time_s is None
+    assert build_mpc(g, realtime=False).config.max_iter == g.max_iter

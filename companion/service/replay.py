@@ -181,7 +181,9 @@ def replay_mission(
     now = [float(first.t_s)]
     blender = AttitudeBlender(use_imu=bool(header.get("imu")))
     link = ReplayLink(lambda: now[0], blender)
-    follower = _LazyFollower(lambda: PipeFollower(rig, config, link))
+    # Replayed as fast as it runs: no wall-time bound on the MPC (a loaded computer must not
+    # change what the replay decides).
+    follower = _LazyFollower(lambda: PipeFollower(rig, config, link, realtime=False))
     cmp = _Compare()
     within = 0
     bad_records = 0

@@ -225,7 +225,9 @@ def _fly(
         gcs_sysid=config.autopilot.gcs_sysid,
         heartbeat_period_s=1.0 / config.autopilot.heartbeat_rate_hz,
     )
-    follower = PipeFollower(rig, config, link)
+    # Simulated time: no wall-time bound on the MPC's solves, or a loaded computer would
+    # change the run (a solve cut short steers differently).
+    follower = PipeFollower(rig, config, link, realtime=False)
     no_echo = NoEchoPolicy(
         kind=config.echosounder.no_echo, max_range_m=config.echosounder.max_range_m
     )
