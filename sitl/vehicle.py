@@ -377,7 +377,10 @@ class Vehicle:
     def __init__(self, params: VehicleParams, state: VehicleState, rng: np.random.Generator):
         self.params = params
         self.state = state
-        self._hull_body: tuple[VehicleParams, Vec] | None = None
+        lo, hi = np.array(params.hull_min_m), np.array(params.hull_max_m)
+        xs, ys = np.linspace(lo[0], hi[0], 4), np.linspace(lo[1], hi[1], 4)
+        #: Corners and bottom-face samples of the hull box in body (n, 3): fixed.
+        self._hull_body_m = np.array([[x, y, z] for x in xs for y in ys for z in (lo[2], hi[2])])
         p = params
         # Fixed consumption of the generator, whatever the parameters: seeded determinism.
         draws = rng.uniform(0.0, 2.0 * math.pi, size=6)
@@ -738,13 +741,5 @@ class Vehicle:
 
     def hull_points_world(self) -> Vec:
         """Corners and bottom-face samples of the hull box in world NED, shape (n, 3)."""
-        # The body-frame samples depend on the parameters only (a truth query per frame).
-        cached = self._hull_body
-        if cached is None or cached[0] is not self.params:
-            lo, hi = np.array(self.params.hull_min_m), np.array(self.params.hull_max_m)
-            xs = np.linspace(lo[0], hi[0], 4)
-            ys = np.linspace(lo[1], hi[1], 4)
-            pts = [[x, y, z] for x in xs for y in ys for z in (lo[2], hi[2])]
-            cached = self._hull_body = (self.params, np.array(pts))
-        out: Vec = cached[1] @ self.state.R_world_body.T + self.state.position_ned_m
+        out: Vec = self._hull_body_m @ self.state.R_world_body.T + self.state.position_ned_m
         return out

@@ -553,13 +553,10 @@ def evaluate(
         for c, cnt in [*((c, run.counts[c]) for c in cams), ("all", total)]:
             sc = edge_scores(cnt)
             cs = run.counts_shown[c] if c != "all" else total_shown
-            recall_shown = cs.truth_matched_px / cs.truth_px if cs.truth_px else None
-            f1_shown = (
-                2.0 * sc.precision * recall_shown / (sc.precision + recall_shown)
-                if sc.precision is not None and recall_shown is not None
-                and sc.precision + recall_shown > 0
-                else None
-            )
+            # The detected side as scored against the whole silhouette, the true side only
+            # where the edge shows: precision as above, recall over the shown pixels.
+            sc_shown = edge_scores(EdgeCounts(cnt.detected_px, cs.truth_px,
+                                              cnt.detected_matched_px, cs.truth_matched_px))
             per = run.f1_per_image[c] if c != "all" else [f for cc in cams
                                                           for f in run.f1_per_image[cc]]
             edges[c] = {
@@ -574,8 +571,8 @@ def evaluate(
                 "shown": None if not recording.has_masks else {
                     "truth_px": cs.truth_px,
                     "share": cs.truth_px / cnt.truth_px if cnt.truth_px else None,
-                    "recall": recall_shown,
-                    "f1": f1_shown,
+                    "recall": sc_shown.recall,
+                    "f1": sc_shown.f1,
                 },
             }
         centre = {}

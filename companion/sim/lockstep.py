@@ -241,20 +241,10 @@ def _fly(
     control_dt = 1.0 / config.guidance.rate_hz
     next_control = 0.0
     recorder = TruthRecorder(truth_path) if truth_path is not None else None
-    cached: list[tuple[float, Truth]] = []
-
-    def truth_now(t_s: float) -> Truth:
-        # Frames and control ticks mostly fall on the same step: compute its truth once.
-        if not cached or cached[0][0] != t_s:
-            cached[:] = [(t_s, sim.truth())]
-        return cached[0][1]
-
     def on_frames(frames: dict[str, RenderedFrame], captured: Truth, t_s: float) -> None:
         # Frames arrive the scenario's camera latency after their capture; the follower and
         # the scoring take them at their capture time.
         link.poll()
-        if captured.t_s == t_s:
-            cached[:] = [(t_s, captured)]
         result = follower.on_frames(captured.t_s, {n: f.image for n, f in frames.items()})
         visible = {n: f.truth.visible_px >= VISIBLE_MIN_PX for n, f in frames.items()}
         run.frames.append(_score_frame(result, _truth_at_x1(sim, captured), visible))
@@ -279,7 +269,7 @@ def _fly(
         if t + 1e-9 >= next_control:
             next_control += control_dt
             ctl = follower.control_tick(t)
-            truth = truth_now(t)
+            truth = sim.truth()  # computed once per step: a capture on it shares it
             heading_err = math.degrees(
                 math.atan2(truth.pipe_direction_level[1], truth.pipe_direction_level[0])
             )

@@ -162,19 +162,19 @@ class PipeTracker:
             self._start(t_s, z, R)
             self.accepted += 1
             return True
+        innovation = _wrapped(z - self.kf.x.ravel())
+        agrees = (
+            float(innovation @ np.linalg.solve(self.kf.P + R, innovation)) <= self.gate_sigma**2
+        )
         if self.status(t_s) is TrackStatus.LOST:
             # The coasted estimate (its covariance grown while coasting) vouches for a
             # measurement that agrees with it; any other waits for confirmation.
-            coasted_agrees = (
-                self._distance2(z - self.kf.x.ravel(), self.kf.P + R) <= self.gate_sigma**2
-            )
-            if not (self._confirmed(t_s, line, z, R) or coasted_agrees):
+            if not (self._confirmed(t_s, line, z, R) or agrees):
                 return False
             self._start(t_s, z, R)
             self.accepted += 1
             return True
-        d2 = self._distance2(z - self.kf.x.ravel(), self.kf.P + R)
-        if d2 > self.gate_sigma**2:
+        if not agrees:
             self.rejected += 1
             self._consecutive_rejects += 1
             # Persistent disagreement means the track is wrong, not the measurements: restart
@@ -187,8 +187,6 @@ class PipeTracker:
             return False
         self._consecutive_rejects = 0
         self._candidates.clear()
-        innovation = z - self.kf.x.ravel()
-        innovation[2:] = np.remainder(innovation[2:] + math.pi, 2 * math.pi) - math.pi
         # Pass the wrapped innovation through z so filterpy's y = z - Hx stays wrapped.
         self.kf.update((self.kf.x.ravel() + innovation).reshape(4, 1), R=R)
         self._last_update_s = t_s
@@ -203,13 +201,6 @@ class PipeTracker:
         self._last_update_s = t_s
         self._consecutive_rejects = 0
         self._candidates.clear()
-
-    @staticmethod
-    def _distance2(innovation: NDArray[np.float64], S: NDArray[np.float64]) -> float:
-        """Squared Mahalanobis distance of a parameter difference (angles wrapped)."""
-        d = np.array(innovation, dtype=np.float64)
-        d[2:] = np.remainder(d[2:] + math.pi, 2 * math.pi) - math.pi
-        return float(d @ np.linalg.solve(S, d))
 
     def _confirmed(
         self, t_s: float, line: PipeLine, z: NDArray[np.float64], R: NDArray[np.float64]
@@ -226,6 +217,15 @@ class PipeTracker:
             except DegenerateGeometryError:
                 return False
             S = R_i + R + np.diag(self._q * max(t_s - t_i, 0.0))
-            if self._distance2(z - z_i, S) > self.gate_sigma**2:
+            d = _wrapped(z - z_i)
+            if float(d @ np.linalg.solve(S, d)) > self.gate_sigma**2:
                 return False
         return True
+
+
+def _wrapped(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A difference of line parameters ``(y0, z0, theta, phi)`` with its angles wrapped to
+    [-pi, pi) (a copy)."""
+    out = np.array(d, dtype=np.float64)
+    out[2:] = np.remainder(out[2:] + math.pi, 2 * math.pi) - math.pi
+    return out
