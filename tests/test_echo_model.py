@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 
 from companion.geometry.lines import DegenerateGeometryError, Plane
-from companion.localization.echo_model import cone_rays, predicted_range_m, solve_axis_depth
+from companion.localization.echo_model import (
+    _linspace,
+    axis_depth_roots,
+    cone_rays,
+    pick_axis_depth,
+    predicted_range_m,
+    solve_axis_depth,
+)
 
 ORIGIN = np.zeros(3)
 DOWN = np.array([0.0, 0.0, 1.0])
@@ -98,3 +105,28 @@ def test_root_matches_a_dense_bisection_across_ray_changes(y0_m: float) -> None:
     z = solve_axis_depth(range_m, plane, ORIGIN, rays, RADIUS_M, prior_z_m=z_true)
     assert z == pytest.approx(0.5 * (lo + hi), abs=1e-3)
     assert z == pytest.approx(z_true, abs=1e-3)
+
+
+def test_roots_are_found_then_picked_by_the_prior() -> None:
+    # The vertical ray over the axis (y0 = 0) meets the pipe's top first: the axis is one
+    # radius below the range. Beside the pipe (y0 = 0.5 m > r) it meets the floor: the axis is
+    # one radius above it. One root each.
+    range_m = 1.2
+    over = axis_depth_roots(range_m, _plane(0.0), ORIGIN, DOWN[None, :], RADIUS_M)
+    beside = axis_depth_roots(range_m, _plane(0.5), ORIGIN, DOWN[None, :], RADIUS_M)
+    assert over == pytest.approx([range_m + RADIUS_M], abs=1e-6)
+    assert beside == pytest.approx([range_m - RADIUS_M], abs=1e-6)
+    # Picking: nearest the prior, else the deepest; none is an error.
+    assert pick_axis_depth([1.0, 2.0, 3.0], range_m, 1.8) == 2.0
+    assert pick_axis_depth([1.0, 2.0, 3.0], range_m, None) == 3.0
+    with pytest.raises(DegenerateGeometryError, match="no pipe depth"):
+        pick_axis_depth([], range_m, None)
+
+
+def test_linspace_is_numpys() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        lo = float(rng.uniform(-5.0, 5.0))
+        hi = lo + float(rng.uniform(0.0, 5.0))
+        for n in (2, 17, 32):
+            np.testing.assert_array_equal(_linspace(lo, hi, n), np.linspace(lo, hi, n))

@@ -13,12 +13,13 @@ import math
 import numpy as np
 import pytest
 
-from companion.geometry.lines import DegenerateGeometryError, PipeLine
+from companion.geometry.lines import DegenerateGeometryError, PipeLine, Plane
 from companion.localization.fusion import (
     AxisConstraint,
     depth_constraint,
     fit_axis,
     level_constraint,
+    plane_constraints,
 )
 
 TRUE = (0.12, 1.65, math.radians(4.0), math.radians(1.5))  # y0, z0, theta, phi
@@ -267,3 +268,24 @@ def test_a_curvature_prior_must_be_positive() -> None:
     truth = PipeLine.from_params(*TRUE)
     with pytest.raises(ValueError, match="curvature_sigma_per_m"):
         fit_axis(_bent_constraints(0.002), truth, radius_m=RADIUS_M, curvature_sigma_per_m=0.0)
+
+
+def test_planes_through_one_centre_share_their_two_points() -> None:
+    # Two planes through the camera centre: the constraints of both at once are each plane's
+    # own, in order (the stretch ends depend on the line and the rays, not on the plane).
+    line = PipeLine.from_params(*TRUE)
+    centre = np.array([0.0, 0.1, 0.0])
+    end_rays = np.array([_unit(line.point_at_x(x) - centre) for x in (1.5, 3.5)])
+    planes = [Plane.through(centre, n) for n in _normals(line)[:2]]
+    both = plane_constraints(planes, centre, line, end_rays, 0.002, kind="tangent")
+    one_by_one = [
+        c
+        for p in planes
+        for c in plane_constraints(p, centre, line, end_rays, 0.002, kind="tangent")
+    ]
+    assert len(both) == len(one_by_one) == 4
+    for a, b in zip(both, one_by_one, strict=True):
+        assert (a.kind, a.x_m, a.sigma, a.offset_m) == (b.kind, b.x_m, b.sigma, b.offset_m)
+        np.testing.assert_array_equal(a.normal, b.normal)
+    # The two points are where the end rays pass the axis (here: through it), at x 1.5 and 3.5.
+    assert [c.x_m for c in both] == pytest.approx([1.5, 3.5, 1.5, 3.5], abs=1e-9)

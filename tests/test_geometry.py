@@ -14,11 +14,13 @@ from companion.geometry.camera import MountedCamera, PinholeCamera
 from companion.geometry.frames import (
     Mount,
     R_level_body,
+    cross3,
     rot_x,
     rot_y,
     rot_z,
     rotation_from_rpy,
     rpy_from_rotation,
+    unit_rows,
 )
 from companion.geometry.lines import (
     DegenerateGeometryError,
@@ -147,3 +149,33 @@ def test_pipe_summary_at_x1():
     y0, z0, th, ph = line.params()
     again = PipeLine.from_params(y0, z0, th, ph)
     np.testing.assert_allclose(again.point_at_x(1.0), line.point_at_x(1.0), atol=1e-12)
+
+
+def test_two_plane_closed_form_agrees_with_the_least_squares_route():
+    # Two planes take the closed form; equal weights send the same pair through the SVD and
+    # least squares of the general case, which must find the same line, angle and residual.
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        point = rng.normal(size=3)
+        direction = np.array([1.0, *rng.normal(scale=0.3, size=2)])
+        planes = [Plane.through(point, np.cross(direction, rng.normal(size=3))) for _ in range(2)]
+        try:
+            closed = intersect_planes(planes, min_angle_deg=2.0)
+        except DegenerateGeometryError:
+            with pytest.raises(DegenerateGeometryError):
+                intersect_planes(planes, weights=[1.0, 1.0], min_angle_deg=2.0)
+            continue
+        general = intersect_planes(planes, weights=[1.0, 1.0], min_angle_deg=2.0)
+        np.testing.assert_allclose(closed.line.direction, general.line.direction, atol=1e-12)
+        np.testing.assert_allclose(closed.line.point_m, general.line.point_m, atol=1e-9)
+        assert closed.min_angle_deg == pytest.approx(general.min_angle_deg, abs=1e-9)
+        assert closed.rms_residual_m == pytest.approx(0.0, abs=1e-12)
+
+
+def test_cross3_and_unit_rows_are_the_textbook_operations():
+    a, b = np.array([1.0, 2.0, 3.0]), np.array([-2.0, 0.5, 4.0])
+    # Hand-expanded determinant: (2*4 - 3*0.5, 3*(-2) - 1*4, 1*0.5 - 2*(-2)).
+    np.testing.assert_array_equal(cross3(a, b), [6.5, -10.0, 4.5])
+    rows = np.array([[3.0, 4.0, 0.0], [0.0, 0.0, -2.0], [1.0, 2.0, 2.0]])
+    expected = [[0.6, 0.8, 0.0], [0.0, 0.0, -1.0], [1 / 3, 2 / 3, 2 / 3]]
+    np.testing.assert_allclose(unit_rows(rows), expected, atol=1e-15)

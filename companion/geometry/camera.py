@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.geometry.frames import Mat3, Mount, Vec3
+from companion.geometry.frames import Mat3, Mount, Vec3, unit_rows
 
 #: Identity camera matrix / rectification: undistortPoints then works in normalized units.
 _EYE3 = np.eye(3)
@@ -72,7 +72,7 @@ class PinholeCamera:
         (normalized units) or for ``iterations`` steps (OpenCV's default of 5 leaves ~1e-5
         in the corners of a wide lens; these defaults reach ~1e-14)."""
         pts = np.ascontiguousarray(xy_distorted, dtype=np.float64)
-        if not np.any(self.D) or len(pts) == 0:
+        if len(pts) == 0 or not self.D.any():
             return np.array(pts, dtype=np.float64, copy=True)
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, tol)
         out = cv2.undistortPoints(
@@ -82,9 +82,8 @@ class PinholeCamera:
 
     def pixels_to_normalized(self, uv: Points) -> Points:
         """Raw pixels (n, 2) to undistorted normalized coordinates (n, 2)."""
-        xd = (uv[:, 0] - self.cx) / self.fx
-        yd = (uv[:, 1] - self.cy) / self.fy
-        return self.undistort(np.stack([xd, yd], axis=1))
+        # ((u - cx) / fx, (v - cy) / fy) for every row at once.
+        return self.undistort((uv - self.K[:2, 2]) / self.K.diagonal()[:2])
 
     def normalized_to_pixels(self, xy: Points) -> Points:
         """Undistorted normalized coordinates (n, 2) to raw pixels (n, 2)."""
@@ -124,7 +123,7 @@ class MountedCamera:
 
     def ray_body_normalized(self, xy: Points) -> Points:
         """Unit rays in body (n, 3) through undistorted normalized coordinates (n, 2)."""
-        rays = np.column_stack([xy, np.ones(len(xy))]) @ self.R_body_optical.T
-        norms = np.linalg.norm(rays, axis=1, keepdims=True)
-        out: Points = rays / norms
-        return out
+        # (x, y, 1) rotated to body: the optical z column is added rather than a column of
+        # ones stacked (one array fewer per call).
+        R = self.R_body_optical
+        return unit_rows(xy @ R[:, :2].T + R[:, 2])

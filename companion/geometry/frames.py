@@ -37,6 +37,21 @@ R_FORWARD_OPTICAL: Mat3 = np.array(
 )
 
 
+def unit_rows(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rows of ``v`` (n, 3) scaled to unit length. For the few rows of the localizer's
+    rays and normals this is several times cheaper than ``v / np.linalg.norm(v, axis=1)``."""
+    out: NDArray[np.float64] = v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+    return out
+
+
+def cross3(a: Vec3, b: Vec3) -> Vec3:
+    """``np.cross(a, b)`` of two 3-vectors, by hand: np.cross's generic broadcasting costs
+    ten times the arithmetic for one pair."""
+    ax, ay, az = a.tolist()
+    bx, by, bz = b.tolist()
+    return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+
 def rot_x(angle_rad: float) -> Mat3:
     """Right-handed rotation about x by ``angle_rad``."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)

@@ -32,7 +32,7 @@ class Plane:
     def through(point_m: Vec3, normal: Vec3) -> Plane:
         """The plane through ``point_m`` with normal ``normal`` (normalised here)."""
         n = np.asarray(normal, dtype=np.float64)
-        n = n / np.linalg.norm(n)
+        n = n / math.sqrt(float(n @ n))
         return Plane(n, float(n @ np.asarray(point_m, dtype=np.float64)))
 
     def rotated(self, R: Mat3) -> Plane:
@@ -64,7 +64,7 @@ class PipeLine:
     def make(point_m: Vec3, direction: Vec3) -> PipeLine:
         """Normalise the direction, flip it to x >= 0, and move the point to x = 0 if possible."""
         a = np.asarray(direction, dtype=np.float64)
-        a = a / np.linalg.norm(a)
+        a = a / math.sqrt(float(a @ a))
         if a[0] < 0.0:
             a = -a
         p = np.asarray(point_m, dtype=np.float64)
@@ -152,6 +152,8 @@ def intersect_planes(
     """
     if len(planes) < 2:
         raise DegenerateGeometryError("need at least two planes")
+    if len(planes) == 2 and weights is None:
+        return _intersect_two_planes(planes[0], planes[1], min_angle_deg)
     w = np.ones(len(planes)) if weights is None else np.asarray(weights, dtype=np.float64)
     sw = np.sqrt(w / w.max())
     N = np.array([p.normal for p in planes]) * sw[:, None]
@@ -173,6 +175,38 @@ def intersect_planes(
     resid = N @ point - d
     rms = float(np.sqrt(np.mean(resid**2)))
     return LineFit(PipeLine.make(point, direction), angle_deg, rms)
+
+
+def _intersect_two_planes(pa: Plane, pb: Plane, min_angle_deg: float) -> LineFit:
+    """:func:`intersect_planes` of two planes in closed form (the stereo and mono-echo case,
+    on every frame: an SVD and a least squares cost twenty times more than this).
+
+    With ``u = n_a x n_b``, the line's direction is ``u / |u|``, the planes' angle is
+    ``atan2(|u|, |n_a . n_b|)`` (what the SVD's second singular value gives for two unit
+    normals), and the point of the line nearest the origin is
+    ``(d_a (n_b x u) + d_b (u x n_a)) / |u|^2``: it satisfies both plane equations and
+    ``u . p = 0`` exactly, the one solution of the (then square) least squares.
+    """
+    ax, ay, az = pa.normal.tolist()
+    bx, by, bz = pb.normal.tolist()
+    da, db = pa.offset_m, pb.offset_m
+    ux, uy, uz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    uu = ux * ux + uy * uy + uz * uz
+    angle_deg = math.degrees(math.atan2(math.sqrt(uu), abs(ax * bx + ay * by + az * bz)))
+    if angle_deg < min_angle_deg:
+        raise DegenerateGeometryError(
+            f"planes are {angle_deg:.2f} deg from parallel (limit {min_angle_deg:.2f} deg)"
+        )
+    # n_b x u and u x n_a.
+    bu = (by * uz - bz * uy, bz * ux - bx * uz, bx * uy - by * ux)
+    ua = (uy * az - uz * ay, uz * ax - ux * az, ux * ay - uy * ax)
+    point = [(da * bu[i] + db * ua[i]) / uu for i in range(3)]
+    resid_a = ax * point[0] + ay * point[1] + az * point[2] - da
+    resid_b = bx * point[0] + by * point[1] + bz * point[2] - db
+    rms = math.sqrt(0.5 * (resid_a * resid_a + resid_b * resid_b))
+    norm_u = math.sqrt(uu)
+    direction = np.array([ux / norm_u, uy / norm_u, uz / norm_u])
+    return LineFit(PipeLine.make(np.array(point), direction), angle_deg, rms)
 
 
 def plane_through_rays(rays: NDArray[np.float64], origin_m: Vec3) -> Plane:
@@ -204,7 +238,7 @@ def bisector_plane(edge_a: Plane, edge_b: Plane, inside_point_m: Vec3) -> Plane:
     if nb @ inside_point_m - db < 0.0:
         nb, db = -nb, -db
     n = na - nb
-    norm = float(np.linalg.norm(n))
+    norm = math.sqrt(float(n @ n))
     if norm < 1e-9:
         raise DegenerateGeometryError("edge planes coincide")
     return Plane(n / norm, (da - db) / norm)

@@ -57,35 +57,67 @@ def predicted_range_m(
 
     The candidate axis is the horizontal line where ``plane`` cuts z = z_axis; the floor is
     the horizontal plane one radius below it. Returns inf where no ray returns.
+
+    :raises DegenerateGeometryError: when ``plane`` is horizontal.
     """
-    n = plane.normal
-    nh2 = float(n[0] ** 2 + n[1] ** 2)
-    if nh2 < 1e-12:
-        raise DegenerateGeometryError("camera plane is horizontal: it has no horizontal line")
-    a = np.array([n[1], -n[0], 0.0]) / math.sqrt(nh2)  # n x z-hat, horizontal
-    z = np.asarray(z_axis_m, dtype=np.float64)
-    # The point of each line nearest the z axis: n_x x + n_y y = d - n_z z, along (n_x, n_y).
-    s = (plane.offset_m - n[2] * z) / nh2
-    points = np.column_stack([s * n[0], s * n[1], z])  # (m, 3)
-    # Floor: z_floor = z + r.
-    dz = rays[:, 2]  # (k,)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_floor = (z[:, None] + radius_m - origin_m[2]) / dz[None, :]
-    t_floor = np.where((dz[None, :] > 1e-9) & (t_floor > 0.0), t_floor, np.inf)
-    # Cylinder of radius r about each candidate line (locally infinite).
-    d_perp = rays - (rays @ a)[:, None] * a[None, :]  # (k, 3)
-    w = origin_m[None, :] - points  # (m, 3)
-    w_perp = w - (w @ a)[:, None] * a[None, :]  # (m, 3)
-    A = np.einsum("kj,kj->k", d_perp, d_perp)[None, :]  # (1, k)
-    B = 2.0 * w_perp @ d_perp.T  # (m, k)
-    C = (np.einsum("mj,mj->m", w_perp, w_perp) - radius_m**2)[:, None]  # (m, 1)
-    disc = B * B - 4.0 * A * C
-    ok = (disc >= 0.0) & (A > 1e-12)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_near = (-B - np.sqrt(np.where(ok, disc, 0.0))) / (2.0 * A)
-    t_cyl = np.where(ok & (t_near > 0.0), t_near, np.inf)
-    out: NDArray[np.float64] = np.minimum(t_floor, t_cyl).min(axis=1)
-    return out
+    return _EchoGeometry(plane, origin_m, rays, radius_m).predicted_range_m(z_axis_m)
+
+
+class _EchoGeometry:
+    """What :func:`predicted_range_m` needs that does not depend on the candidate depths,
+    computed once: :func:`axis_depth_roots` evaluates it on the same plane and rays three
+    times per range (the scan and two refinement rounds of a root)."""
+
+    def __init__(self, plane: Plane, origin_m: Vec3, rays: Rays, radius_m: float) -> None:
+        n = plane.normal
+        nh2 = float(n[0] ** 2 + n[1] ** 2)
+        if nh2 < 1e-12:
+            raise DegenerateGeometryError("camera plane is horizontal: it has no horizontal line")
+        self.offset_m, self.n_z, self.nh2 = plane.offset_m, float(n[2]), nh2
+        self.n_h = np.array([n[0], n[1], 0.0])  # the normal's horizontal part
+        self.origin_m, self.radius_m = origin_m, radius_m
+        a = np.array([n[1], -n[0], 0.0]) / math.sqrt(nh2)  # n x z-hat: every line's direction
+        # The sounder's position across the lines (its component along them dropped).
+        self.origin_perp = origin_m - float(origin_m @ a) * a
+        # The floor below is met first by the steepest ray going down (None: no ray goes down).
+        dz_max = float(rays[:, 2].max())
+        self.dz_max = dz_max if dz_max > 1e-9 else None
+        # The rays' components across the lines, and the quadratic's coefficients of them:
+        # |w + t d|^2 = r^2 across the lines is A t^2 + B t + C = 0 with A = |d|^2, B = 2 w.d.
+        d_perp = rays - (rays @ a)[:, None] * a[None, :]  # (k, 3)
+        self.d_perp_2T = 2.0 * d_perp.T  # (3, k)
+        A = np.einsum("kj,kj->k", d_perp, d_perp)[None, :]  # (1, k)
+        self.four_A = 4.0 * A
+        self.A_ok = A > 1e-12  # the rays not parallel to the lines
+        self.two_A = np.where(self.A_ok, 2.0 * A, 1.0)  # no division by zero where not ok
+
+    def predicted_range_m(self, z_axis_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """See :func:`predicted_range_m`."""
+        radius_m = self.radius_m
+        z = np.asarray(z_axis_m, dtype=np.float64)
+        # The point of each line nearest the z axis is (s n_x, s n_y, z), with
+        # n_x x + n_y y = d - n_z z; it has no component along the lines, so the sounder's
+        # offset from the line, across it, is origin_perp minus that point.
+        s = (self.offset_m - self.n_z * z) / self.nh2
+        w_perp = self.origin_perp - s[:, None] * self.n_h  # (m, 3)
+        w_perp[:, 2] -= z
+        # Floor: z_floor = z + r, at range (z + r - z_origin) / d_z along a ray going down: the
+        # nearest is along the steepest ray (the same number as the minimum over the rays, as
+        # a correctly rounded division is monotonic in its divisor).
+        drop = z + radius_m - self.origin_m[2]
+        if self.dz_max is None:
+            t_floor = np.full(len(z), np.inf)
+        else:
+            t_floor = np.where(drop > 0.0, drop / self.dz_max, np.inf)
+        # Cylinder of radius r about each candidate line (locally infinite).
+        B = w_perp @ self.d_perp_2T  # (m, k)
+        C = (np.einsum("mj,mj->m", w_perp, w_perp) - radius_m**2)[:, None]  # (m, 1)
+        disc = B * B - self.four_A * C
+        ok = (disc >= 0.0) & self.A_ok
+        t_near = (-B - np.sqrt(np.where(ok, disc, 0.0))) / self.two_A
+        t_cyl = np.where(ok & (t_near > 0.0), t_near, np.inf)
+        out: NDArray[np.float64] = np.minimum(t_floor, t_cyl.min(axis=1))
+        return out
 
 
 def solve_axis_depth(
@@ -106,15 +138,40 @@ def solve_axis_depth(
 
     :raises DegenerateGeometryError: when no depth explains the range.
     """
+    roots = axis_depth_roots(range_m, plane, origin_m, rays, radius_m, n_grid=n_grid)
+    return pick_axis_depth(roots, range_m, prior_z_m)
+
+
+def axis_depth_roots(
+    range_m: float,
+    plane: Plane,
+    origin_m: Vec3,
+    rays: Rays,
+    radius_m: float,
+    *,
+    n_grid: int = 32,
+) -> list[float]:
+    """Every axis depth (level z, m) found whose predicted first return equals ``range_m``
+    (:func:`solve_axis_depth` before it picks one; empty when none does).
+
+    :raises DegenerateGeometryError: when ``plane`` is horizontal.
+    """
     z0 = float(origin_m[2]) + 0.02
     z1 = float(origin_m[2]) + range_m + 2.0 * radius_m + 0.5
-    grid = np.linspace(z0, z1, n_grid)
-    f = predicted_range_m(grid, plane, origin_m, rays, radius_m) - range_m
-    roots = [
-        _refine_root(float(grid[i]), float(grid[i + 1]), float(f[i]), range_m, plane,
-                     origin_m, rays, radius_m)
+    grid = _linspace(z0, z1, n_grid)
+    echo = _EchoGeometry(plane, origin_m, rays, radius_m)
+    f = echo.predicted_range_m(grid) - range_m
+    return [
+        _refine_root(float(grid[i]), float(grid[i + 1]), float(f[i]), range_m, echo)
         for i in _sign_changes(f)
     ]
+
+
+def pick_axis_depth(roots: list[float], range_m: float, prior_z_m: float | None) -> float:
+    """The root of :func:`axis_depth_roots` nearest ``prior_z_m``, or the deepest without one.
+
+    :raises DegenerateGeometryError: when there is no root.
+    """
     if not roots:
         raise DegenerateGeometryError(f"no pipe depth explains an echo range of {range_m:.3f} m")
     if prior_z_m is not None:
@@ -134,6 +191,16 @@ _REFINE_POINTS = 17
 _REFINE_ROUNDS = 2
 
 
+def _linspace(start: float, stop: float, num: int) -> NDArray[np.float64]:
+    """``np.linspace(start, stop, num)`` (num >= 2), the same numbers by the same arithmetic
+    (``arange * step + start``, the last set to ``stop``) without its generic-input overhead,
+    which costs more than the rest of a refinement round's bookkeeping."""
+    out = np.arange(num, dtype=np.float64) * ((stop - start) / (num - 1))
+    out += start
+    out[-1] = stop
+    return out
+
+
 def _sign_changes(f: NDArray[np.float64]) -> NDArray[np.intp]:
     """Indices i where f changes sign between i and i + 1, both finite (inf: no return)."""
     finite = np.isfinite(f)
@@ -147,17 +214,14 @@ def _refine_root(
     hi: float,
     f_lo: float,
     range_m: float,
-    plane: Plane,
-    origin_m: Vec3,
-    rays: Rays,
-    radius_m: float,
+    echo: _EchoGeometry,
 ) -> float:
     """A root of predicted - measured range inside [lo, hi], where f(lo) = ``f_lo`` and the
     sign changes: the first sign change of each round's samples brackets the next round."""
     f_hi = -f_lo
     for _ in range(_REFINE_ROUNDS):
-        zs = np.linspace(lo, hi, _REFINE_POINTS)
-        fs = predicted_range_m(zs, plane, origin_m, rays, radius_m) - range_m
+        zs = _linspace(lo, hi, _REFINE_POINTS)
+        fs = echo.predicted_range_m(zs) - range_m
         fs[0] = f_lo  # the end points are known; recomputing them could flip a zero's sign
         s = np.sign(fs)
         change = np.flatnonzero(s[:-1] != s[1:])

@@ -109,17 +109,21 @@ class AxisFit:
 
 def _stretch_x(line: PipeLine, centre_m: Vec3, rays: NDArray[np.float64]) -> tuple[float, float]:
     """Level x of the axis points nearest each ray (the ends of the stretch a camera saw)."""
-    a = line.direction
+    # Scalar arithmetic on 3-vectors: numpy's per-call overhead dominates at this size.
+    ax, ay, az = line.direction.tolist()
+    px, py, pz = line.point_m.tolist()
+    cx, cy, cz = centre_m.tolist()
+    wx, wy, wz = cx - px, cy - py, cz - pz
+    a_w = ax * wx + ay * wy + az * wz
     xs = []
-    for v in rays:
+    for vx, vy, vz in rays.tolist():
         # Closest points of the ray C + t v and the line P + s a.
-        w = centre_m - line.point_m
-        b = float(a @ v)
+        b = ax * vx + ay * vy + az * vz
         den = 1.0 - b * b
         if den < 1e-9:
             continue
-        s = (float(a @ w) - b * float(v @ w)) / den
-        xs.append(float(line.point_m[0] + s * a[0]))
+        s = (a_w - b * (vx * wx + vy * wy + vz * wz)) / den
+        xs.append(px + s * ax)
     if not xs:
         xs = [1.0]
     lo, hi = min(xs), max(xs)
@@ -130,7 +134,7 @@ def _stretch_x(line: PipeLine, centre_m: Vec3, rays: NDArray[np.float64]) -> tup
 
 
 def plane_constraints(
-    plane: Plane,
+    plane: Plane | Sequence[Plane],
     centre_m: Vec3,
     line: PipeLine,
     end_rays: NDArray[np.float64],
@@ -139,7 +143,8 @@ def plane_constraints(
     kind: str = "plane",
     floor_m: float = PLANE_FLOOR_M,
 ) -> list[AxisConstraint]:
-    """Two constraints from one plane through ``centre_m``, at the ends of the seen stretch.
+    """Two constraints from one plane through ``centre_m``, at the ends of the seen stretch
+    (from each of several planes through it, in their order: they share the two points).
 
     :param line: a first estimate of the axis, to place the two points.
     :param end_rays: unit rays (level) from the camera centre through the two ends of the
@@ -147,23 +152,20 @@ def plane_constraints(
     :param sigma_rad: the plane's angular standard deviation.
     :param floor_m: a distance-independent standard deviation added in quadrature, m.
     """
-    out = []
+    points = []
     for x in _stretch_x(line, centre_m, end_rays):
         try:
             p = line.point_at_x(x)
         except DegenerateGeometryError:
             p = line.point_m
-        dist = float(np.linalg.norm(p - centre_m))
-        out.append(
-            AxisConstraint(
-                kind,
-                x,
-                math.hypot(sigma_rad * dist, floor_m),
-                normal=plane.normal,
-                offset_m=plane.offset_m,
-            )
-        )
-    return out
+        dist = math.dist(p.tolist(), centre_m.tolist())
+        points.append((x, math.hypot(sigma_rad * dist, floor_m)))
+    planes = [plane] if isinstance(plane, Plane) else plane
+    return [
+        AxisConstraint(kind, x, sigma, normal=pl.normal, offset_m=pl.offset_m)
+        for pl in planes
+        for x, sigma in points
+    ]
 
 
 def depth_constraint(x_m: float, z_m: float, sigma_m: float) -> AxisConstraint:
@@ -174,6 +176,9 @@ def depth_constraint(x_m: float, z_m: float, sigma_m: float) -> AxisConstraint:
 def level_constraint(sigma_rad: float) -> AxisConstraint:
     """The pipe lies horizontally (elevation 0), with ``sigma_rad`` of model uncertainty."""
     return AxisConstraint("level", 0.0, sigma_rad)
+
+
+_KINDS = frozenset({"plane", "tangent", "depth", "level"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,92 +207,115 @@ class _Stacked:
 
     @staticmethod
     def of(constraints: Sequence[AxisConstraint]) -> _Stacked:
-        kinds = [c.kind for c in constraints]
-        unknown = set(kinds) - {"plane", "tangent", "depth", "level"}
+        unknown = {c.kind for c in constraints} - _KINDS
         if unknown:
             raise ValueError(f"unknown constraint kind(s): {', '.join(sorted(unknown))}")
-        zero = np.zeros(3)
-        x = np.array([c.x_m for c in constraints], dtype=np.float64)
-        inv_sigma = 1.0 / np.array([c.sigma for c in constraints], dtype=np.float64)
-        normal = np.array(
-            [zero if c.normal is None else c.normal for c in constraints], dtype=np.float64
-        ).reshape(-1, 3)
-        offset = np.array([c.offset_m for c in constraints], dtype=np.float64)
-        value = np.array([c.value for c in constraints], dtype=np.float64)
-        plane = np.array([k in ("plane", "tangent") for k in kinds], dtype=bool)
-        depth = np.array([k == "depth" for k in kinds], dtype=np.float64)
-        level = np.array([k == "level" for k in kinds], dtype=np.float64)
-        tangent = np.array([k == "tangent" for k in kinds], dtype=np.float64)
-        chord = np.array([c.chord_half_m for c in constraints], dtype=np.float64)
-        return _Stacked(
-            x_m=x,
-            chord_shift=chord * chord / 3.0,
-            wy=np.where(plane, normal[:, 1], 0.0) * inv_sigma,
-            wz=np.where(plane, normal[:, 2], depth) * inv_sigma,
-            wl=level * inv_sigma,
-            wt=tangent * inv_sigma,
-            wc=np.where(plane, normal[:, 0] * x - offset, -value) * inv_sigma,
+        # Row by row in Python floats, then one array: for the few tens of rows of a fit this
+        # costs a fraction of building each column with numpy.
+        rows = np.array([_Stacked._row(c) for c in constraints], dtype=np.float64).reshape(-1, 7)
+        x, chord_shift, wy, wz, wl, wt, wc = rows.T
+        return _Stacked(x_m=x, chord_shift=chord_shift, wy=wy, wz=wz, wl=wl, wt=wt, wc=wc)
+
+    @staticmethod
+    def _row(c: AxisConstraint) -> tuple[float, float, float, float, float, float, float]:
+        """One constraint's ``(x_m, chord_shift, wy, wz, wl, wt, wc)`` (see the class)."""
+        inv_sigma = 1.0 / c.sigma
+        chord_shift = c.chord_half_m * c.chord_half_m / 3.0
+        if c.kind in ("plane", "tangent"):
+            nx, ny, nz = (0.0, 0.0, 0.0) if c.normal is None else c.normal.tolist()
+            wt = inv_sigma if c.kind == "tangent" else 0.0
+            wc = (nx * c.x_m - c.offset_m) * inv_sigma
+            return c.x_m, chord_shift, ny * inv_sigma, nz * inv_sigma, 0.0, wt, wc
+        wc = -c.value * inv_sigma
+        if c.kind == "depth":
+            return c.x_m, chord_shift, 0.0, inv_sigma, 0.0, 0.0, wc
+        return c.x_m, chord_shift, 0.0, 0.0, inv_sigma, 0.0, wc  # level
+
+
+class _Model:
+    """The residuals and Jacobian of one fit: :class:`_Stacked` rows plus the priors, with
+    everything that does not depend on the parameters computed once per
+    :func:`fit_axis` call rather than once per Gauss-Newton step.
+
+    The residuals are linear in every parameter but ``theta`` (whose column is zero in
+    :attr:`jac_fixed`, the Jacobian's constant part): ``r = jac_fixed @ params + r_const``
+    plus each row's ``x tan(theta)`` and ``x tan(phi) / cos(theta)`` terms of the axis point;
+    only the ``theta`` and ``phi`` columns of the Jacobian change from step to step.
+    """
+
+    def __init__(
+        self,
+        stacked: _Stacked,
+        radius_prior: tuple[float, float] | None,
+        fixed_radius_m: float,
+        layout: _Layout,
+        n_params: int,
+    ) -> None:
+        c = stacked
+        n_meas = self.n_meas = len(c.x_m)
+        n_radius = 1 if radius_prior is not None else 0
+        n_prior = n_radius + (2 if layout.curvature is not None else 0)
+        # Each row's y and z weights times its x: every step's theta and phi terms are
+        # combinations of these two columns (see residuals).
+        self.x_w = np.column_stack([c.x_m * c.wy, c.x_m * c.wz])
+        jac = np.zeros((n_meas + n_prior, n_params))
+        r_const = np.zeros(n_meas + n_prior)
+        jac[:n_meas, 0] = c.wy
+        jac[:n_meas, 1] = c.wz
+        # The level constraint's phi (plus each step's phi-dependent part of the axis point).
+        jac[:n_meas, 3] = c.wl
+        r_const[:n_meas] = c.wc
+        row = n_meas
+        if layout.radius is not None:
+            jac[:n_meas, layout.radius] = -c.wt
+        else:  # tangent planes at the fixed radius
+            r_const[:n_meas] -= c.wt * fixed_radius_m
+        if radius_prior is not None:
+            assert layout.radius is not None
+            r0, sigma_r = radius_prior
+            jac[row, layout.radius] = 1.0 / sigma_r
+            r_const[row] = -r0 / sigma_r
+            row += 1
+        if layout.curvature is not None:
+            # The bent axis: the tangent line at x_ref plus half the curvatures (second
+            # derivatives of y and z by level x) times the squared distance from x_ref, so
+            # that (y0, z0, theta, phi) stay the tangent line there; a stretch's plane sees
+            # its chord (AxisConstraint.chord_half_m).
+            k = layout.curvature
+            bend = 0.5 * (c.x_m - layout.tangent_x_m) ** 2 - c.chord_shift
+            jac[:n_meas, k] = c.wy * bend
+            jac[:n_meas, k + 1] = c.wz * bend
+            # Zero-mean prior on each curvature: a straight axis unless the views say otherwise.
+            inv_k = 1.0 / layout.curvature_sigma_per_m
+            jac[row, k] = inv_k
+            jac[row + 1, k + 1] = inv_k
+        self.jac_fixed = jac
+        self.r_const = r_const
+
+    def residuals(
+        self, params: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Whitened residuals and their Jacobian by ``params`` ((y0, z0, theta, phi), then
+        the radius and the two curvatures when they are free, as the layout places them)."""
+        theta, phi = float(params[2]), float(params[3])
+        n_meas = self.n_meas
+        ct, tt = math.cos(theta), math.tan(theta)
+        cp, tp = math.cos(phi), math.tan(phi)
+        # The axis point at level x is (x, y0 + x tan(theta), z0 + x tan(phi) / cos(theta))
+        # (plus the bend): its linear part is in jac_fixed; its theta and phi terms, with
+        # d(py)/d(theta) = x / cos^2 theta and d(pz)/d(theta, phi) =
+        # (x tan(phi) tan(theta) / cos(theta), x / (cos^2 phi cos theta)), are the x-weighted
+        # y and z weights times these coefficients: the residual term, then the two columns.
+        coefficients = np.array(
+            [[tt, 1.0 / (ct * ct), 0.0], [tp / ct, tp * tt / ct, 1.0 / (cp * cp * ct)]]
         )
-
-
-def _residuals(
-    params: NDArray[np.float64],
-    stacked: _Stacked,
-    radius_prior: tuple[float, float] | None,
-    fixed_radius_m: float,
-    layout: _Layout,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Whitened residuals and their Jacobian by ``params`` ((y0, z0, theta, phi), then the
-    radius and the two curvatures when they are free, as ``layout`` places them); tangent
-    planes use ``fixed_radius_m`` when the radius is not among the parameters."""
-    y0, z0, theta, phi = (float(v) for v in params[:4])
-    c = stacked
-    x = c.x_m
-    ct, tt = math.cos(theta), math.tan(theta)
-    cp, tp = math.cos(phi), math.tan(phi)
-    # The axis point at level x, (x, y0 + x tan(theta), z0 + x tan(phi) / cos(theta)).
-    py = y0 + x * tt
-    pz = z0 + x * (tp / ct)
-    if layout.curvature is not None:
-        # The bent axis: the tangent line at x_ref plus half the curvatures (second
-        # derivatives of y and z by level x) times the squared distance from x_ref, so that
-        # (y0, z0, theta, phi) stay the tangent line there; a stretch's plane sees its chord
-        # (AxisConstraint.chord_half_m).
-        k = layout.curvature
-        bend = 0.5 * (x - layout.tangent_x_m) ** 2 - c.chord_shift
-        py = py + float(params[k]) * bend
-        pz = pz + float(params[k + 1]) * bend
-    radius = float(params[layout.radius]) if layout.radius is not None else fixed_radius_m
-    n_meas = len(x)
-    n_prior = (1 if radius_prior is not None else 0) + (2 if layout.curvature is not None else 0)
-    r = np.empty(n_meas + n_prior)
-    jac = np.zeros((n_meas + n_prior, len(params)))
-    r[:n_meas] = c.wy * py + c.wz * pz + c.wl * phi - c.wt * radius + c.wc
-    # d(py)/d(y0, theta) = (1, x / cos^2 theta); d(pz)/d(z0, theta, phi) =
-    # (1, x tan(phi) tan(theta) / cos(theta), x / (cos^2 phi cos theta)).
-    jac[:n_meas, 0] = c.wy
-    jac[:n_meas, 1] = c.wz
-    jac[:n_meas, 2] = x * (c.wy / (ct * ct) + c.wz * (tp * tt / ct))
-    jac[:n_meas, 3] = x * c.wz / (cp * cp * ct) + c.wl
-    row = n_meas
-    if layout.radius is not None:
-        jac[:n_meas, layout.radius] = -c.wt
-    if radius_prior is not None:
-        assert layout.radius is not None
-        r0, sigma_r = radius_prior
-        r[row] = (radius - r0) / sigma_r
-        jac[row, layout.radius] = 1.0 / sigma_r
-        row += 1
-    if layout.curvature is not None:
-        k = layout.curvature
-        jac[:n_meas, k] = c.wy * bend
-        jac[:n_meas, k + 1] = c.wz * bend
-        # Zero-mean prior on each curvature: a straight axis unless the views say otherwise.
-        inv_k = 1.0 / layout.curvature_sigma_per_m
-        r[row : row + 2] = params[k : k + 2] * inv_k
-        jac[row, k] = inv_k
-        jac[row + 1, k + 1] = inv_k
-    return r, jac
+        terms = self.x_w @ coefficients
+        r = self.jac_fixed @ params + self.r_const
+        r[:n_meas] += terms[:, 0]
+        jac = self.jac_fixed.copy()
+        jac[:n_meas, 2] = terms[:, 1]
+        jac[:n_meas, 3] += terms[:, 2]
+        return r, jac
 
 
 @dataclass(frozen=True, slots=True)
@@ -352,28 +380,33 @@ def fit_axis(
         dtype=np.float64,
     )
     prior = (radius_m, float(radius_sigma_m)) if radius_sigma_m is not None else None
-    stacked = _Stacked.of(constraints)
-    rows = len(constraints) + (1 if prior is not None else 0) + (2 if curved else 0)
-    weights = np.ones(rows)
+    model = _Model(_Stacked.of(constraints), prior, radius_m, layout, len(params))
+    # Each row's Huber weight on its squared residual (all one without huber_k).
+    row_weights = np.ones(len(model.jac_fixed))
     for _ in range(iterations):
-        r, jac = _residuals(params, stacked, prior, radius_m, layout)
+        r, jac = model.residuals(params)
         if huber_k is not None:
-            weights = np.sqrt(np.minimum(1.0, huber_k / np.maximum(np.abs(r), 1e-12)))
-            r, jac = r * weights, jac * weights[:, None]
-        # The normal equations (4 to 7 unknowns): a fraction of lstsq's SVD cost per step. A
-        # poorly conditioned system is caught by the singular values after the loop.
+            row_weights = np.minimum(1.0, huber_k / np.maximum(np.abs(r), 1e-12))
+            jac_t = jac.T * row_weights
+        else:
+            jac_t = jac.T
+        # The weighted normal equations (4 to 7 unknowns): a fraction of lstsq's SVD cost per
+        # step. A poorly conditioned system is caught by the singular values after the loop.
         try:
-            step = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
+            step = np.linalg.solve(jac_t @ jac, jac_t @ -r)
         except np.linalg.LinAlgError as err:
             raise DegenerateGeometryError(f"axis least squares failed: {err}") from err
-        if not np.all(np.isfinite(step)):
-            raise DegenerateGeometryError("axis least squares diverged")
         params = params + step
+        step_list = step.tolist()
+        # A sum is finite only when every term is (inf and nan propagate): one check.
+        if not math.isfinite(sum(step_list)):
+            raise DegenerateGeometryError("axis least squares diverged")
         if abs(float(params[2])) > _MAX_THETA_RAD or abs(float(params[3])) > _MAX_THETA_RAD:
             raise DegenerateGeometryError("fitted axis turned perpendicular to level x")
-        if float(np.max(np.abs(step[:4]))) < 1e-9:
+        if max(map(abs, step_list[:4])) < 1e-9:
             break
-    r, jac = _residuals(params, stacked, prior, radius_m, layout)
+    weights = np.sqrt(row_weights)
+    r, jac = model.residuals(params)
     r, jac = r * weights, jac * weights[:, None]
     normal = jac.T @ jac
     # Conditioning, not just invertibility: a near-singular normal matrix is a degenerate view.

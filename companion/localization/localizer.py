@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.geometry.camera import MountedCamera
-from companion.geometry.frames import R_level_body
+from companion.geometry.frames import R_level_body, cross3, unit_rows
 from companion.geometry.lines import (
     DegenerateGeometryError,
     PipeLine,
@@ -43,7 +43,7 @@ from companion.geometry.lines import (
     plane_through_rays,
 )
 from companion.geometry.rig import Rig
-from companion.localization.echo_model import cone_rays, solve_axis_depth
+from companion.localization.echo_model import axis_depth_roots, cone_rays, pick_axis_depth
 from companion.localization.fusion import (
     PLANE_FLOOR_M,
     AxisConstraint,
@@ -183,6 +183,9 @@ class Localizer:
         self.min_plane_angle_deg = min_plane_angle_deg
         self.pixel_sigma_px = pixel_sigma_px
         self._views: dict[str, _View] = {}
+        # The echo range's candidate axis depths per camera (and range), also once per call:
+        # fused and its mono-echo start solve the same range against the same bisector.
+        self._echo_roots: dict[tuple[str, float], list[float]] = {}
         # The echo sounder's beam cone, sampled once in body: each frame rotates it to level.
         self._cone_body: NDArray[np.float64] | None = (
             cone_rays(rig.echosounder.axis_body, rig.echosounder_beamwidth_deg)
@@ -229,6 +232,7 @@ class Localizer:
         # Each camera's planes are built once per call: fused and its single-method start
         # and checks all use the same views.
         self._views = {}
+        self._echo_roots = {}
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
         has_echo = range_m is not None and self.rig.echosounder is not None
@@ -301,15 +305,15 @@ class Localizer:
         det = detections[name]
         assert det is not None
         pa, pb, stretches = _edge_planes_body(cam, det, with_stretches=with_stretches)
-        ends = np.array([det.centre.p0_px, det.centre.p1_px], dtype=np.float64)
+        (u0, v0), (u1, v1) = det.centre.p0_px, det.centre.p1_px
         # The centre line's middle and its two ends, undistorted in one call.
-        body_rays = cam.ray_body(np.vstack([ends.mean(axis=0), ends]))
+        body_rays = cam.ray_body(np.array([[0.5 * (u0 + u1), 0.5 * (v0 + v1)], [u0, v0], [u1, v1]]))
         bis = bisector_plane(pa, pb, cam.centre_body + body_rays[0])
-        rays = body_rays[1:] @ R.T
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        rays = unit_rows(body_rays[1:] @ R.T)
+        mean_ray = 0.5 * (rays[0] + rays[1])
         centre = R @ cam.centre_body
         # Edge planes oriented with the pipe on their positive side (as the bisector's).
-        inside = centre + rays.mean(axis=0)
+        inside = centre + mean_ray
         pa, pb = pa.rotated(R), pb.rotated(R)
         if pa.signed_distance_m(inside) < 0.0:
             pa = Plane(-pa.normal, -pa.offset_m)
@@ -319,7 +323,7 @@ class Localizer:
         if stretches is not None:
             # To level, and oriented with the pipe on their positive side (as the edges').
             normals = stretches[0] @ R.T
-            normals *= np.where(normals @ rays.mean(axis=0) < 0.0, -1.0, 1.0)[:, None]
+            normals[normals @ mean_ray < 0.0] *= -1.0
             stretches = (normals, stretches[1] @ R.T)
         return _View(
             name,
@@ -346,11 +350,15 @@ class Localizer:
         # stretches of a bending pipe give bisector planes that share no axis, and the
         # intersection of those nearly parallel planes (0.2 m apart) can then be far off. The
         # check needs no configured diameter: a wrong one must not disable stereo.
-        axis_points = [fit.line.point_at_x(x_m) for x_m in _CHECK_X_M]
+        axis_points = np.array([fit.line.point_at_x(x_m) for x_m in _CHECK_X_M])
         tangents = [t for v in views for t in (v.edge_a, v.edge_b)]
-        dists = [abs(t.signed_distance_m(q)) for t in tangents for q in axis_points]
+        # Every tangent plane's distance to every check point, in one product.
+        normals = np.array([t.normal for t in tangents])
+        offsets = np.array([[t.offset_m] for t in tangents])
+        dists = np.abs(normals @ axis_points.T - offsets).ravel().tolist()
         spread = max(dists) - min(dists)
-        if spread > max(self.tangent_tol_frac * float(np.mean(dists)), _TANGENT_TOL_MIN_M):
+        mean_m = sum(dists) / len(dists)
+        if spread > max(self.tangent_tol_frac * mean_m, _TANGENT_TOL_MIN_M):
             raise DegenerateGeometryError(
                 f"stereo axis is not equidistant from the edge planes ({min(dists):.3f}.."
                 f"{max(dists):.3f} m): the cameras saw different stretches of a bend?"
@@ -383,9 +391,12 @@ class Localizer:
                 prior_z = float(prior.point_at_x(0.0)[2])
             except DegenerateGeometryError:
                 prior_z = None
-        z = solve_axis_depth(
-            range_m, view.bisector, origin, rays, self.rig.pipe_radius_m, prior_z_m=prior_z
-        )
+        key = (view.name, range_m)
+        roots = self._echo_roots.get(key)
+        if roots is None:
+            roots = axis_depth_roots(range_m, view.bisector, origin, rays, self.rig.pipe_radius_m)
+            self._echo_roots[key] = roots
+        z = pick_axis_depth(roots, range_m, prior_z)
         footprint_x = float((origin + range_m * beam)[0])
         sigma = _ECHO_SIGMA_M[0] + _ECHO_SIGMA_M[1] * range_m
         return depth_constraint(footprint_x, z, sigma)
@@ -417,8 +428,8 @@ class Localizer:
     ) -> Localization:
         view = self._planes_level(name, detections, R)
         pa, pb = view.edge_a, view.edge_b
-        direction = np.cross(pa.normal, pb.normal)
-        sin_full = float(np.linalg.norm(direction))
+        direction = cross3(pa.normal, pb.normal)
+        sin_full = math.sqrt(float(direction @ direction))
         if sin_full < math.sin(math.radians(0.05)):
             raise DegenerateGeometryError("edge planes are parallel: pipe too far for its diameter")
         direction /= sin_full
@@ -426,8 +437,8 @@ class Localizer:
         half = 0.5 * math.atan2(sin_full, cos_full)
         dist = self.rig.pipe_radius_m / math.sin(half)
         # Towards the pipe inside the bisector plane, perpendicular to the axis direction.
-        toward = np.cross(direction, view.bisector.normal)
-        if toward @ view.end_rays.mean(axis=0) < 0.0:
+        toward = cross3(direction, view.bisector.normal)
+        if toward @ (view.end_rays[0] + view.end_rays[1]) < 0.0:  # against the mean ray
             toward = -toward
         line = PipeLine.make(view.centre_m + dist * toward, direction)
         constraints = view.constraints(line, "tangent")
@@ -641,7 +652,7 @@ def _edge_planes_body(
     values, vectors = np.linalg.eigh(np.array(scatters))
     normals = vectors[:, :, 0]
     # The second eigenvalue is the square of plane_through_rays' second singular value.
-    if np.any(values[whole, 1] < 1e-18):
+    if (values[whole, 1] < 1e-18).any():
         raise DegenerateGeometryError("rays are parallel")
     centre = cam.centre_body
     pa, pb = (Plane(normals[i], float(normals[i] @ centre)) for i in whole)  # unit normals
@@ -653,9 +664,14 @@ def _edge_planes_body(
 def _stretch_turn_rad(view: _View) -> float:
     """The largest angle between consecutive stretch planes of one edge of ``view``, rad."""
     assert view.stretches is not None
-    n = view.stretches[0].reshape(2, _EDGE_STRETCHES, 3)
-    cos = np.abs(np.einsum("ekj,ekj->ek", n[:, :-1], n[:, 1:]))
-    return float(np.arccos(min(1.0, float(cos.min()))))
+    # A few dot products of 3-vectors: Python floats beat numpy's per-call overhead here.
+    normals = view.stretches[0].tolist()  # edge by edge, stretch by stretch
+    cos = min(
+        abs(sum(p * q for p, q in zip(normals[i], normals[i + 1], strict=True)))
+        for edge in range(2)
+        for i in range(edge * _EDGE_STRETCHES, (edge + 1) * _EDGE_STRETCHES - 1)
+    )
+    return math.acos(min(1.0, cos))
 
 
 def _stretch_constraints(
@@ -685,14 +701,20 @@ def _stretch_constraints(
         u = (x - _TANGENT_X_M)[:, None]
         point = p0 + (x - p0[0])[:, None] * slope + 0.5 * u * u * k
         tangent = slope + u * k
-        return point, tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+        return point, unit_rows(tangent)
 
     # Level x of the axis points nearest each end ray: the closest points of the ray and
-    # the axis' tangent line, first the straight line's, then twice more along a bent axis
-    # (a far ray grazes the axis, so its nearest point moves far along it as the axis bends).
-    x = np.zeros(len(v))
-    for k in [np.zeros(3)] + ([kappa, kappa] if any(curvature_per_m) else []):
-        q, d = axis(x, k)
+    # the axis' tangent line, first the straight line's (one point and direction for every
+    # ray), then twice more along a bent axis (a far ray grazes the axis, so its nearest
+    # point moves far along it as the axis bends).
+    q0 = p0 - p0[0] * slope
+    d0 = slope / math.sqrt(float(slope @ slope))
+    w0 = centre - q0
+    b = v @ d0
+    t = (float(d0 @ w0) - b * (v @ w0)) / np.maximum(1.0 - b * b, 1e-9)
+    x = q0[0] + t * d0[0]
+    for _ in range(2 if any(curvature_per_m) else 0):
+        q, d = axis(x, kappa)
         w = centre - q
         b = np.einsum("ij,ij->i", v, d)
         den = np.maximum(1.0 - b * b, 1e-9)
@@ -705,16 +727,20 @@ def _stretch_constraints(
     half = np.maximum(seen_half, 0.2)
     xs = np.column_stack([mid - half, mid + half])
     pts, _ = axis(xs.ravel(), kappa)
-    dist = np.linalg.norm(pts - centre, axis=1).reshape(-1, 2)
+    diff = pts - centre
+    dist = np.sqrt(np.einsum("ij,ij->i", diff, diff)).reshape(-1, 2)
     sigma = np.hypot(view.sigma_rad * dist, view.floor_m)
+    # Python floats for the constraints (numpy scalars would slow every use downstream).
+    xs_m, sigmas = xs.tolist(), sigma.tolist()
+    offsets_m, halves_m = offsets.tolist(), seen_half.tolist()
     return [
         AxisConstraint(
             "tangent",
-            float(xs[k, j]),
-            float(sigma[k, j]),
+            xs_m[k][j],
+            sigmas[k][j],
             normal=normals[k],
-            offset_m=float(offsets[k]),
-            chord_half_m=float(seen_half[k]),
+            offset_m=offsets_m[k],
+            chord_half_m=halves_m[k],
         )
         for k in range(len(normals))
         for j in (0, 1)
@@ -748,10 +774,6 @@ class _View:
             planes, sigma_rad = [self.bisector], self.sigma_rad / math.sqrt(2.0)
         else:
             planes, sigma_rad = [self.edge_a, self.edge_b], self.sigma_rad
-        return [
-            c
-            for p in planes
-            for c in plane_constraints(
-                p, self.centre_m, line, self.end_rays, sigma_rad, kind=kind, floor_m=self.floor_m
-            )
-        ]
+        return plane_constraints(
+            planes, self.centre_m, line, self.end_rays, sigma_rad, kind=kind, floor_m=self.floor_m
+        )
