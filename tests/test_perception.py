@@ -10,7 +10,7 @@ import pytest
 
 from companion.geometry.rig import DEFAULT_RIG_PATH, load_rig
 from companion.perception import PipetrackDetector
-from companion.perception.pipetrack import _edge_snr, _trim_caps
+from companion.perception.pipetrack import _edge_snr, _trim_caps, _windows
 from companion.sim.lockstep import camera_specs
 from sitl.camera import Cylinder, SimCamera
 from sitl.frames import R_from_rpy
@@ -607,3 +607,45 @@ def test_a_followed_pipe_is_kept_when_the_segmentation_finds_one_edge_along_the_
     found = det.detect(img)
     assert found is not None
     _edges_on(found, truth)
+
+
+@pytest.mark.parametrize("vertical", [True, False])
+def test_scan_line_windows_are_the_pixels_along_the_line_clamped_to_the_border(vertical):
+    """Each window holds the m pixels from its start on along its scan line (a row when
+    ``vertical``, else a column), a pixel off the image replaced by the nearest one on the
+    border, whatever the window's position: checked pixel by pixel against the image, for
+    windows inside, over either border, and with a start per line."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    h, w = (48, 64) if vertical else (64, 48)  # scan lines, positions along them
+    m = 9
+    line = np.array([[0, 5, 20, h - 1], [1, 6, 21, h - 1]])  # (lines, n)
+    start = np.array([[-12, -3, 10, w - 4], [-2, w - m, w + 5, 0]])
+    got = _windows(img, vertical, line, start, m)
+    assert got.shape == (2, 4, m, 3) and got.dtype == np.float32
+    for i in range(2):
+        for j in range(4):
+            for k in range(m):
+                at = min(max(int(start[i, j]) + k, 0), w - 1)
+                pixel = img[line[i, j], at] if vertical else img[at, line[i, j]]
+                assert np.array_equal(got[i, j, k], pixel.astype(np.float32))
+    # One start per scan line broadcast over the lines.
+    shared = _windows(img, vertical, line, start[0], m)
+    assert np.array_equal(shared[0], got[0])
+
+
+def test_a_detector_gives_each_image_the_same_result_as_a_fresh_one():
+    """The segmentation keeps its whole-image work arrays from frame to frame: what it finds
+    in an image must not depend on the images it saw before (here: a pipe, a floor without
+    one, another pipe, each on a whole-image segmentation)."""
+    rng = np.random.default_rng(8)
+    images = [_analytic_pipe(150.0, rng)[0], _rippled_floor(rng, 0.25, pipe=False)[0],
+              _analytic_pipe(330.0, rng)[0]]
+    det = PipetrackDetector(full_every=0)
+    for i, img in enumerate(images):
+        got, fresh = det.detect(img), PipetrackDetector(full_every=0).detect(img)
+        assert (got is None) == (fresh is None) == (i == 1)
+        if got is not None and fresh is not None:
+            for a, b in zip(got.edges, fresh.edges, strict=True):
+                assert a.p0_px == b.p0_px and a.p1_px == b.p1_px
+            assert got.confidence == fresh.confidence

@@ -213,6 +213,9 @@ class PipetrackDetector(Detector):
         # The last whole-image detection was weak (see :meth:`detect`): not followed.
         self._weak = False
         self._designs: dict[tuple[int, int], NDArray[np.float64]] = {}
+        # The segmentation's whole-image work arrays, kept from frame to frame (see
+        # :meth:`_buffer`).
+        self._buffers: dict[str, NDArray[Any]] = {}
         self.camera = camera
         self.straight_tol_px = straight_tol_px
         self.min_area_frac = min_area_frac
@@ -302,9 +305,11 @@ class PipetrackDetector(Detector):
         previous = self._prior
         h, w = bgr.shape[:2]
         f = self.segment_scale
-        small = np.asarray(
-            cv2.resize(bgr, (w // f, h // f), interpolation=cv2.INTER_AREA), dtype=np.float32
-        )
+        shape = (h // f, w // f, 3)
+        small8 = cv2.resize(bgr, shape[1::-1], dst=self._buffer("small8", shape, np.uint8),
+                            interpolation=cv2.INTER_AREA)
+        small = self._buffer("small", shape, np.float32)
+        small[...] = small8  # (uint8 to float32: exact)
         design = self._design(w, h)
         fit = _background_fit(small, design, _GRID, _BG_MEDIAN_CELLS)
         det = self._segment(bgr, small, fit, previous)
@@ -335,32 +340,43 @@ class PipetrackDetector(Detector):
         f = self.segment_scale
         # Flat-field: divide out the smooth illumination (attenuation, lamps, vignetting) per
         # channel, so a seafloor texture becomes multiplicative noise around zero.
-        bg = fit.evaluate(small.shape[1], small.shape[0])
+        shape, grey = small.shape, small.shape[:2]
+        buf = self._buffer
+        bg = fit.evaluate(buf("bg", shape, np.float32))
         # (I - bg) / (bg + floor): relative contrast, damped where the image is dark (vignetted
         # corners, far water), where sensor noise would otherwise dominate the ratio.
-        # (cv2 arithmetic: the same float32 operations as numpy's, without its temporaries.)
-        x = cv2.divide(cv2.subtract(small, bg), cv2.add(bg, _DARK_FLOOR_BGR))
+        # (cv2 arithmetic into the kept work arrays: the same float32 operations as numpy's.)
+        x = cv2.subtract(small, bg, dst=buf("x_raw", shape, np.float32))
+        x = cv2.divide(x, cv2.add(bg, _DARK_FLOOR_BGR, dst=buf("tmp", shape, np.float32)), dst=x)
         # Average over a few pixels: a pipe is tens of pixels wide, sensor noise is per pixel,
         # so this lifts a faint pipe (turbid water) out of the noise. Edges are refined on the
         # full-resolution image, not on this.
         smooth = max(3, (2 * _SMOOTH_PX) // f | 1)  # _SMOOTH_PX at half resolution, odd
-        x = cv2.blur(x, (smooth, smooth))
+        x = cv2.blur(x, (smooth, smooth), dst=buf("x", shape, np.float32))
         # The floor's texture statistics, robustly (the pipe is the outlier), and every
         # pixel's Mahalanobis distance from them: colour-aware, contrast-adaptive.
         every = max(1, 16 // f)  # ~1200 samples of a 640 x 480 image at any scale
         whiten = _floor_whitener(x[::every, ::every].reshape(-1, 3))
         if whiten is None:
             return None
-        y = cv2.transform(x, whiten)
-        d = cv2.sqrt(cv2.transform(cv2.multiply(y, y), _SUM3))
+        # (into the arrays the flat-fielding is done with: fewer of them stay in the cache)
+        y = cv2.transform(x, whiten, dst=buf("tmp", shape, np.float32))
+        d = cv2.transform(cv2.multiply(y, y, dst=buf("x_raw", shape, np.float32)), _SUM3,
+                          dst=buf("d", grey, np.float32))
+        d = cv2.sqrt(d, dst=d)
         # Pixels more than _MIN_SIGMA floor standard deviations out, or above Otsu's split of
         # the distance if that is higher (a strong pipe), are candidates.
-        d8 = cv2.convertScaleAbs(d, alpha=255.0 / _D_CLIP)
-        otsu, _ = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        d8 = cv2.convertScaleAbs(d, dst=buf("d8", grey, np.uint8), alpha=255.0 / _D_CLIP)
+        otsu, _ = cv2.threshold(d8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU,
+                                dst=buf("mask", grey, np.uint8))
         level8 = max(float(otsu), _MIN_SIGMA * 255.0 / _D_CLIP)
-        _, mask = cv2.threshold(d8, level8, 255, cv2.THRESH_BINARY)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        _, mask = cv2.threshold(d8, level8, 255, cv2.THRESH_BINARY, dst=buf("mask", grey, np.uint8))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel, dst=buf("open", grey, np.uint8))
+        # (Grana's block-based labelling: the same labels as the default algorithm, which
+        # costs twice as much here.)
+        n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+            mask, 8, cv2.CV_32S, cv2.CCL_GRANA, labels=buf("labels", grey, np.int32)
+        )
         if n < 2:
             return None
         # The largest elongated blob is the pipe. Compact blobs (a rock, a dark vignetted
@@ -380,7 +396,7 @@ class PipetrackDetector(Detector):
                 continue
             elongation = float(np.sqrt(evals[1] / evals[0]))
             if elongation >= self.min_elongation:
-                found = blob, blob8, evecs
+                found = blob, blob8, evecs, int(best)
                 break
             # A wide pipe whose far end fades into turbid water segments as only its lit near
             # stretch, cut by the image border: a stub too short to look elongated (the narrow
@@ -398,15 +414,15 @@ class PipetrackDetector(Detector):
                 # Its principal axes say little about its direction; the border it enters
                 # by does (it runs up the image from there), unless a corner.
                 vert = None if x0 == 0 or x0 + bw == mw else True
-                stub = blob, blob8, evecs, vert
+                stub = blob, blob8, evecs, int(best), vert
         is_stub = found is None and stub is not None
         stub_vertical = None
         if found is None:
             if stub is None:
                 return None
-            found = stub[:3]
-            stub_vertical = stub[3]
-        blob, blob8, evecs = found
+            found = stub[:4]
+            stub_vertical = stub[4]
+        blob, blob8, evecs, label = found
         # Fisher's discriminant between the blob and the floor: the channel weights that
         # separate them best, used to find the edges at full resolution.
         mu = np.array(cv2.mean(x, mask=blob8)[:3])
@@ -420,7 +436,11 @@ class PipetrackDetector(Detector):
         # colour direction (the pipe's majority) measures the pipe's contrast then.
         if separation > 0.0:
             along = (whiten @ mu) / separation
-            typical = float(_median(y[blob] @ along))
+            # (within the blob's bounding box: the same pixels in the same order, fewer to
+            # look at)
+            x0, y0, bw, bh = (int(v) for v in stats[label, :4])
+            box = (slice(y0, y0 + bh), slice(x0, x0 + bw))
+            typical = float(_median(y[box][blob[box]] @ along))
             separation = max(separation, typical)
         long_axis = evecs[:, 1]
         step = max(1, self.step_px // f)
@@ -820,6 +840,20 @@ class PipetrackDetector(Detector):
                 out[i] = (np.concatenate([r, new_r]), np.concatenate([p, new_p]))
         return out[0], out[1]
 
+    def _buffer(self, name: str, shape: tuple[int, ...], dtype: type) -> NDArray[Any]:
+        """A work array kept for the next frame (its contents are whatever it last held).
+
+        The segmentation's whole-image arrays are about 1 MB each: allocated afresh on every
+        frame, each can be new memory that the kernel maps in page by page (replaying
+        recorded images, a thousand page faults per segmentation, 13 % of the detector's CPU
+        time in ``curved`` and 20 % in ``turbid``; less in a mission, whose larger heap is
+        reused). A detector is therefore not to be shared between threads (nor is its prior).
+        """
+        out = self._buffers.get(name)
+        if out is None or out.shape != shape or out.dtype != dtype:
+            out = self._buffers[name] = np.empty(shape, dtype)
+        return out
+
     def _design(self, width_px: int, height_px: int) -> NDArray[np.float64]:
         key = (width_px, height_px)
         if key not in self._designs:
@@ -952,32 +986,32 @@ def _robust_line(
     """
     inliers = np.ones(len(work), dtype=bool)
     resid = np.zeros(len(work))
-    d = p = np.zeros(2)
+    px = py = cos_t = sin_t = 0.0
     x, y = work[:, 0], work[:, 1]
     for _ in range(4):
         m = np.count_nonzero(inliers)
         if m < 5:
             return None
         xs, ys = x[inliers], y[inliers]
-        p = np.array([float(xs.sum()) / m, float(ys.sum()) / m])
-        dx, dy = xs - p[0], ys - p[1]
+        px, py = float(xs.sum()) / m, float(ys.sum()) / m
+        dx, dy = xs - px, ys - py
         # Total least squares: the principal axis of the scatter matrix, in closed form
         # (the right singular vector an SVD of the centred points gives, up to sign).
         sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
         theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
-        d = np.array([math.cos(theta), math.sin(theta)])
-        resid = (y - p[1]) * d[0] - (x - p[0]) * d[1]
+        cos_t, sin_t = math.cos(theta), math.sin(theta)
+        resid = (y - py) * cos_t - (x - px) * sin_t
         r_in = resid[inliers]
         sigma = max(0.3, 2.5 * math.sqrt(float(r_in @ r_in) / m))
         new = np.abs(resid) < max(1.0, sigma)
-        if np.array_equal(new, inliers):
+        if bool((new == inliers).all()):
             break
         inliers = new
     m = np.count_nonzero(inliers)
     if m < 5:
         return None
     r_in = resid[inliers]
-    return inliers, p, d, math.sqrt(float(r_in @ r_in) / m)
+    return inliers, np.array([px, py]), np.array([cos_t, sin_t]), math.sqrt(float(r_in @ r_in) / m)
 
 
 @dataclass(frozen=True, slots=True)
@@ -992,13 +1026,13 @@ class _BackgroundFit:
     cells_shape: tuple[int, ...]
     used: NDArray[np.bool_]
 
-    def evaluate(self, width_px: int, height_px: int) -> NDArray[np.float32]:
-        """The fit on a ``width_px`` x ``height_px`` image grid (bilinear between the block
-        centres), at least 1.0 (a level to divide by)."""
+    def evaluate(self, out: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The fit on the image grid of ``out`` (height, width, 3), written into it (bilinear
+        between the block centres), at least 1.0 (a level to divide by); returns ``out``."""
         fitted = np.maximum(self.design @ self.coef, 1.0).reshape(self.cells_shape)
-        out = cv2.resize(fitted.astype(np.float32), (width_px, height_px),
-                         interpolation=cv2.INTER_LINEAR)
-        return np.asarray(out, dtype=np.float32)
+        cv2.resize(fitted.astype(np.float32), (out.shape[1], out.shape[0]), dst=out,
+                   interpolation=cv2.INTER_LINEAR)
+        return out
 
 
 def _background_fit(
@@ -1223,29 +1257,21 @@ def _refine_core(
     # (np.minimum/np.maximum: np.clip's dispatch costs several times more at these sizes.)
     r = np.minimum(np.maximum(np.round(rows).astype(np.intp), half_lines), h - 1 - half_lines)
     c0 = np.round(coarse).astype(np.intp)
-    offsets = np.arange(-half_window - 2, half_window + 3)
     lines = np.arange(-half_lines, half_lines + 1)
-    # Flat pixel indices of the window on the scan line and its neighbours, gathered in one
-    # take (fancy indexing with two index arrays, once per line, cost several times more).
-    line = r[None, :, None] + lines[:, None, None]  # (lines, n, 1)
-    if np.ndim(slope) == 0 and float(slope) == 0.0:
-        # The same window on every line (most calls): its columns are built once.
-        cols = np.minimum(np.maximum(c0[:, None] + offsets[None, :], 0), w - 1)  # (n, m)
-        idx = line * W + cols[None] if vertical else cols[None] * W + line  # (lines, n, m)
-    else:
+    line = r[None, :] + lines[:, None]  # (lines, n)
+    start = c0 - (half_window + 2)  # the window's first position on each line
+    if np.ndim(slope) != 0 or float(slope) != 0.0:
+        # The window on scan line j lines away shifted by slope * j.
         slopes = np.broadcast_to(np.asarray(slope, dtype=np.float64), (len(c0),))
-        shift = np.round(lines[:, None] * slopes[None, :]).astype(np.intp)  # (lines, n)
-        cols_all = c0[None, :, None] + shift[:, :, None] + offsets[None, None, :]
-        cols_all = np.minimum(np.maximum(cols_all, 0), w - 1)
-        idx = line * W + cols_all if vertical else cols_all * W + line  # (lines, n, m)
-        cols = cols_all[half_lines]
-    patch = img.reshape(-1, img.shape[2]).take(idx.reshape(-1), axis=0).astype(np.float32)
-    prof = (patch @ weights.astype(np.float32)).reshape(idx.shape).sum(axis=0)
+        start = start[None, :] + np.round(lines[:, None] * slopes[None, :]).astype(np.intp)
+    m = 2 * half_window + 5
+    patch = _windows(img, vertical, line, start, m)  # (lines, n, m, channels)
+    prof = (patch.reshape(-1, patch.shape[-1]) @ weights.astype(np.float32)).reshape(
+        patch.shape[:-1]).sum(axis=0)  # (n, m)
     # [1 2 1] / 4 along the row, then the central difference g[u] = I[u + 1] - I[u - 1]: in
     # one, the kernel [-1 -2 0 2 1] / 4.
     g = (prof[:, 4:] - prof[:, :-4]) + 2.0 * (prof[:, 3:-1] - prof[:, 1:-3])
     g *= np.asarray(rising, dtype=np.float32).reshape(-1, 1) * 0.25
-    cols = cols[:, 2:-2]
     k = np.arange(len(rows))
     idx_max = np.minimum(np.maximum(np.argmax(g, axis=1), 1), g.shape[1] - 2)
     g0, gm, gp = g[k, idx_max], g[k, idx_max - 1], g[k, idx_max + 1]
@@ -1254,9 +1280,14 @@ def _refine_core(
     offset = 0.5 * (gm - gp) / np.minimum(denom, -1e-12)
     offset[denom >= 0.0] = 0.0
     # OpenCV/ROS convention: the centre of pixel u has coordinate u.
-    out = cols[k, idx_max] + np.minimum(np.maximum(offset, -0.5), 0.5).astype(np.float64)
+    # g[:, i] is centred on position c0 - half_window + i (on the image: clipped to it).
+    at = np.minimum(np.maximum(c0 + (idx_max - half_window), 0), w - 1)
+    out = at + np.minimum(np.maximum(offset, -0.5), 0.5).astype(np.float64)
     if noise is None:
-        row_noise = _median(np.abs(g).T) + 1e-6
+        # (each window's median, partitioned along the window: the same value as along the
+        # transposed axis, without its copy)
+        half = (g.shape[1]) // 2
+        row_noise = np.partition(np.abs(g), half, axis=1)[:, half] + 1e-6
         level = float(_median(row_noise)) if len(rows) else 0.0
         out[g0 < clear * row_noise] = np.nan
     else:
@@ -1264,6 +1295,49 @@ def _refine_core(
         out[g0 < clear * noise] = np.nan
     out[(c0 < 0) | (c0 >= w)] = np.nan
     return out, level
+
+
+def _windows(
+    img: NDArray[np.uint8],
+    vertical: bool,
+    line: NDArray[np.intp],
+    start: NDArray[np.intp],
+    m: int,
+) -> NDArray[np.float32]:
+    """The ``m`` pixels from ``start`` on along each scan line ``line`` (image rows when
+    ``vertical``, else columns; ``line`` and ``start`` broadcast together to a shape S), as
+    float32 of shape S + (m, channels); positions off the image take the nearest pixel on
+    its border (the scan line's first or last).
+
+    A window along a row is ``m`` x channels contiguous bytes, one slice of a strided view
+    of the image: gathering those slices costs a third to a half less than gathering every
+    pixel by its own index (numpy copies one 3-byte pixel at a time there). ``line`` must
+    lie on the image.
+    """
+    img = np.ascontiguousarray(img)
+    H, W, C = img.shape
+    h, w = (H, W) if vertical else (W, H)
+    if m > w:  # (no window that long in this detector)
+        raise ValueError(f"window of {m} px on scan lines of {w} px")
+    if not vertical:
+        # Down a column a window is not contiguous: its pixels are gathered one by one.
+        rows_along = np.minimum(np.maximum(start[..., None] + np.arange(m), 0), w - 1)
+        idx = rows_along * W + line[..., None]
+        patch: NDArray[np.float32] = img.reshape(-1, C).take(idx.reshape(-1), axis=0)
+        return patch.astype(np.float32).reshape(*idx.shape, C)
+    # view[l, s] = the m pixels from s on along row l.
+    view = np.ndarray((h, w - m + 1, m, C), np.uint8, img, 0, (C * W, C, C, 1))
+    s = np.minimum(np.maximum(start, 0), w - m)
+    out: NDArray[np.float32] = view[line, s].astype(np.float32)
+    if bool((start != s).any()):  # windows over the border: re-picked from the one inside
+        first = np.broadcast_to(start, out.shape[:-2]).reshape(-1)
+        inside = np.minimum(np.maximum(first, 0), w - m)
+        cut = np.flatnonzero(first != inside)
+        first, inside = first[cut], inside[cut]
+        flat = out.reshape(-1, m, C)
+        pick = np.minimum(np.maximum(first[:, None] + np.arange(m), 0), w - 1) - inside[:, None]
+        flat[cut] = np.take_along_axis(flat[cut], pick[:, :, None], axis=1)
+    return out
 
 
 def _steps_at(
@@ -1279,20 +1353,15 @@ def _steps_at(
     between pixels) and at :data:`_CONTINUE_OFF_PX` px outside it (beyond the edge, away from
     the pipe: ``rising`` +1 for a low-side edge): shape (1 + offsets, n, 3), signed so that
     the pipe side minus the outside is positive."""
-    H, W = img.shape[:2]
-    h, w = (H, W) if vertical else (W, H)
+    h = img.shape[0] if vertical else img.shape[1]  # scan lines
     r = np.minimum(np.maximum(np.round(rows).astype(np.intp), 1), h - 3)
     at = np.concatenate([[0.0], -np.asarray(_CONTINUE_OFF_PX, dtype=np.float64)])
     centres = pos[None, :] + at[:, None] * rising[None, :]  # (1 + offsets, n)
     base = np.floor(centres).astype(np.intp)
     frac = (centres - base).astype(np.float32)[..., None]
-    offsets = np.arange(-2, 4)
-    cols = np.minimum(np.maximum(base[..., None] + offsets, 0), w - 1)  # (k, n, 6)
-    line = r[None, :, None] + _CONTINUE_LINES[:, None, None]  # (lines, n, 1)
-    cols4 = cols[:, None]  # (k, 1, n, 6)
-    idx = line[None] * W + cols4 if vertical else cols4 * W + line[None]  # (k, lines, n, 6)
-    patch = img.reshape(-1, img.shape[2]).take(idx.reshape(-1), axis=0).astype(np.float32)
-    prof = patch.reshape(*idx.shape, img.shape[2]).sum(axis=1)  # (k, n, 6, c)
+    line = r[None, :] + _CONTINUE_LINES[:, None]  # (lines, n)
+    # Six pixels from base - 2 on, on every line: (k, lines, n, 6, c) summed over the lines.
+    prof = _windows(img, vertical, line[None], (base - 2)[:, None, :], 6).sum(axis=1)
     g0 = (prof[:, :, 4] - prof[:, :, 0]) + 2.0 * (prof[:, :, 3] - prof[:, :, 1])
     g1 = (prof[:, :, 5] - prof[:, :, 1]) + 2.0 * (prof[:, :, 4] - prof[:, :, 2])
     sign = (0.25 * rising.astype(np.float32))[None, :, None]
@@ -1513,8 +1582,10 @@ def _clean(rows: Points, pos: Points) -> Track:
     if n < 5:
         return rows, pos
     padded = np.concatenate([pos[:1], pos[:1], pos, pos[-1:], pos[-1:]])
-    # (a view of the five-sample windows: stacking five copies cost more at these sizes)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 5)  # (n, 5)
+    # A view of the five-sample windows (stacking five copies, or sliding_window_view's
+    # checks, cost more than the median at these sizes).
+    step = padded.strides[0]
+    windows = np.ndarray((n, 5), padded.dtype, padded, 0, (step, step))  # (n, 5)
     med = np.partition(windows, 2, axis=1)[:, 2]
     keep = np.abs(pos - med) <= _POLYLINE_TOL_PX
     return rows[keep], pos[keep]
