@@ -436,8 +436,9 @@ class AutopilotLink:
         samples = self._attitudes
         if not samples or t_s < samples[0].t_s or t_s > samples[-1].t_s:
             return None
-        times = [s.t_s for s in samples]
-        i = bisect.bisect_left(times, t_s)
+        # (A deque indexes in C: bisecting it by key costs log n lookups, where a list of
+        # its times costs the whole buffer on every call, several times per frame.)
+        i = bisect.bisect_left(samples, t_s, key=_sample_time_s)
         after = samples[i]
         if after.t_s == t_s or i == 0:
             return after
@@ -1112,6 +1113,10 @@ def _quaternion_from_euler(roll: float, pitch: float, yaw: float) -> list[float]
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     ]
+
+
+def _sample_time_s(sample: AttitudeSample) -> float:
+    return sample.t_s
 
 
 def _lerp(a: float, b: float, f: float) -> float:
