@@ -31,8 +31,9 @@ from companion.geometry.frames import R_level_body
 from companion.geometry.lines import DegenerateGeometryError, PipeLine
 from companion.geometry.rig import Rig
 from companion.localization import Localization, Localizer
-from companion.perception import Detection, PipetrackDetector
+from companion.perception import Detection, ExpectedEdges, PipetrackDetector
 from companion.tracking import PipeTracker, TrackStatus, VehicleMotion
+from companion.tracking.projection import expected_in_images
 from drivers.echosounder import RangeSample
 from guidance import MpcConfig, MpcReference, MpcResult, MpcWeights, PipeMpc, ReducedModel
 from guidance.standoff import RiserProfile, cone_range_m, cone_rays, depth_shift_for_range_m
@@ -43,6 +44,9 @@ log = logging.getLogger(__name__)
 _RANGE_HISTORY = 30
 #: An echo sample further than this from a frame's capture time is not used with it, s.
 _RANGE_MAX_AGE_S = 0.5
+#: Track states whose prediction is given to the detectors as where to look (a lost track's
+#: is not: it has drifted for longer than ``[tracking] lost_after_s``).
+_HINTING = frozenset({TrackStatus.TRACKING, TrackStatus.COASTING})
 
 
 class Phase(enum.Enum):
@@ -214,14 +218,7 @@ class PipeFollower:
         # One detector per camera: each fits its lines in that camera's undistorted coordinates.
         self.detectors = {n: PipetrackDetector(mc.camera) for n, mc in rig.cameras.items()}
         self.localizer = Localizer(rig, min_plane_angle_deg=config.localization.min_plane_angle_deg)
-        tr = config.tracking
-        self.tracker = PipeTracker(
-            gate_sigma=tr.gate_sigma,
-            lost_after_s=tr.lost_after_s,
-            process_noise_pos_m=tr.process_noise_pos_m,
-            process_noise_angle_rad=math.radians(tr.process_noise_angle_deg),
-            confirm_frames=tr.confirm_frames,
-        )
+        self.tracker = PipeTracker.from_config(config.tracking)
         g = config.guidance
         self.mpc = build_mpc(g, realtime=realtime)
         self.reference = MpcReference(standoff_m=g.standoff_m, speed_mps=g.speed_mps)
@@ -485,12 +482,13 @@ class PipeFollower:
         att = self.link.attitude_at(t_imu)
         roll, pitch = (att.roll_rad, att.pitch_rad) if att is not None else (0.0, 0.0)
         min_conf = self.config.perception.min_confidence
+        self._predict_track(t_capture_s)
+        expected = self._expected_edges(t_capture_s, R_level_body(roll, pitch), images)
         detections: dict[str, Detection | None] = {}
         for name, img in images.items():
-            det = self.detectors[name].detect(img)
+            det = self.detectors[name].detect(img, expected=expected.get(name))
             detections[name] = det if det is not None and det.confidence >= min_conf else None
         range_m = self._fresh_range_m(t_capture_s)
-        self._predict_track(t_capture_s)
         loc = self.localizer.localize(
             detections,
             range_m=range_m,
@@ -502,6 +500,17 @@ class PipeFollower:
         if loc is not None:
             self.tracker.update(t_capture_s, loc.line, loc.covariance)
         return FrameResult(t_capture_s, detections, loc, range_m, roll, pitch)
+
+    def _expected_edges(
+        self, t_s: float, R_level_body: NDArray[np.float64], images: dict[str, NDArray[np.uint8]]
+    ) -> dict[str, ExpectedEdges | None]:
+        """Where the track, carried to ``t_s``, puts the pipe's edges in each image (the
+        detector searches there when it finds nothing by itself); none once it is lost."""
+        line = self.tracker.line
+        if line is None or self.tracker.status(t_s) not in _HINTING:
+            return {}
+        sizes = {n: (int(img.shape[1]), int(img.shape[0])) for n, img in images.items()}
+        return expected_in_images(self.rig, line, R_level_body, sizes)
 
     def _predict_track(self, t_s: float) -> None:
         """Carry the track to ``t_s`` with the vehicle's motion since the last prediction."""

@@ -649,3 +649,63 @@ def test_a_detector_gives_each_image_the_same_result_as_a_fresh_one():
             for a, b in zip(got.edges, fresh.edges, strict=True):
                 assert a.p0_px == b.p0_px and a.p1_px == b.p1_px
             assert got.confidence == fresh.confidence
+
+
+def _small_stub(
+    rng: np.random.Generator, top_v: float, width_px: float, contrast: float = 1.0
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """A textured floor with a band ``width_px`` wide from row ``top_v`` to the bottom border
+    (u = 300 + 0.2 v at its left edge); returns the image and the two edges' u(v) per row."""
+    h, w = 480, 640
+    texture = 1.0 + 0.05 * cv2.GaussianBlur(rng.standard_normal((h, w)), (0, 0), 3.0)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    left_u = 300.0 + 0.2 * vv
+    right_u = left_u + width_px
+    inside = (uu > left_u) & (uu < right_u) & (vv >= top_v)
+    floor = np.array([100.0, 120.0, 90.0])
+    img = np.where(inside[..., None], floor + contrast * np.array([-25.0, 25.0, 10.0]), floor)
+    img = np.clip(img * texture[..., None] + rng.normal(0.0, 6.0, (h, w, 3)), 0, 255)
+    return img.astype(np.uint8), (left_u[:, 0], right_u[:, 0])
+
+
+def test_the_tracks_expected_edges_find_a_pipe_the_segmentation_cannot():
+    """A pipe stub 10 px wide and 50 rows long at the bottom border is smaller than the
+    smallest blob the segmentation takes for a pipe: alone, the detector reports none. Given
+    where the track expects the edges (2 px off), it finds both on the true silhouette. The
+    same expectation on a floor without the pipe, or turned 10 deg, finds nothing."""
+    rng = np.random.default_rng(31)
+    det = PipetrackDetector()
+    clear, _ = _small_stub(rng, 0.0, 40.0)
+    floor, _ = _small_stub(rng, 480.0, 40.0)
+    assert det.detect(clear) is not None  # learns the pipe's colour
+    assert det.detect(floor) is None  # and loses it
+    img, (left_u, right_u) = _small_stub(rng, 430.0, 10.0)
+    rows = np.arange(430.0, 480.0)
+    expected = tuple(np.column_stack([u[430:] + 2.0, rows]) for u in (left_u, right_u))
+    assert PipetrackDetector().detect(img) is None
+    assert det.detect(img) is None
+    found = det.detect(img, expected=expected)
+    assert found is not None and found.confidence > 0.5
+    for edge, true_u in zip(sorted(found.edges, key=lambda e: e.p0_px[0]), (left_u, right_u),
+                            strict=True):
+        u, v = edge.points_px[:, 0], edge.points_px[:, 1]
+        assert v.min() > 420.0
+        assert np.median(np.abs(u - np.interp(v, np.arange(480.0), true_u))) < 0.5
+    det.reset()
+    assert det.detect(floor, expected=expected) is None
+    # Turned 10 deg about the stub's middle: it crosses the true edges instead of following.
+    c, s = math.cos(math.radians(10.0)), math.sin(math.radians(10.0))
+    mid = np.array([left_u[455] + 5.0, 455.0])
+    turned = tuple((e - mid) @ np.array([[c, s], [-s, c]]) + mid for e in expected)
+    det.reset()
+    assert det.detect(img, expected=turned) is None
+
+
+def test_without_a_learned_colour_the_expected_edges_are_not_searched():
+    """The expected edges are searched in the channel mix of the detector's last detection:
+    a detector that has seen none yet reports none, even given them."""
+    rng = np.random.default_rng(32)
+    img, (left_u, right_u) = _small_stub(rng, 430.0, 10.0)
+    rows = np.arange(430.0, 480.0)
+    expected = tuple(np.column_stack([u[430:], rows]) for u in (left_u, right_u))
+    assert PipetrackDetector().detect(img, expected=expected) is None

@@ -20,7 +20,8 @@ Methods (:data:`METHODS`), each a :meth:`companion.localization.Localizer.locali
 
 Detectors: the seeds' are stateless; ``pipetrack`` runs as the service runs it
 (:class:`companion.follower.PipeFollower`): one :class:`~companion.perception.PipetrackDetector`
-per camera over the whole pass (its frame-to-frame prior at work), detections under the
+per camera over the whole pass (its frame-to-frame prior at work), given where the service's
+track predicts the pipe in each image (:class:`_TrackHints`), detections under the
 service's ``perception.min_confidence`` dropped. No tracker prior is given to the localizer:
 every frame is localized on its own, as seed 000 did.
 
@@ -60,11 +61,11 @@ if TYPE_CHECKING:  # numpy, OpenCV and the localizer load when an evaluation run
     import numpy as np
     from numpy.typing import NDArray
 
-    from companion.config import ServiceConfig
-    from companion.evaluation.scenes import Recording
+    from companion.config import ServiceConfig, TrackingConfig
+    from companion.evaluation.scenes import Recording, StereoSample
     from companion.geometry.camera import PinholeCamera
     from companion.localization import Localization, Localizer
-    from companion.perception.base import Detection, Detector, EdgeLine
+    from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
 
 __all__ = [
     "CAMERAS",
@@ -341,6 +342,7 @@ class _Job:
     window_px: int
     min_confidence: float
     min_plane_angle_deg: float
+    tracking: TrackingConfig
 
 
 #: The job a forked worker evaluates: set by :func:`evaluate` before the pool forks, so the
@@ -376,10 +378,12 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
         axis_dev={c: [] for c in cams},
         detected={c: 0 for c in cams},
     )
+    hints = _TrackHints(job, cams) if name == "pipetrack" else None
     for s, ft in zip(recording.samples, job.frames, strict=True):
         dets: dict[str, Detection | None] = {}
+        expected = hints.expected(s, ft) if hints is not None else {}
         for c in cams:
-            det = detectors[c].detect(s.images[c])
+            det = detectors[c].detect(s.images[c], expected=expected.get(c))
             if name == "pipetrack" and det is not None and det.confidence < job.min_confidence:
                 det = None  # as PipeFollower.on_frames filters them
             dets[c] = det
@@ -421,7 +425,53 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
                 run.outcomes[mode][m].append(outcome)
                 good[m] = outcome == "tp"
             run.either_echo_tp[mode].append(good["left+echo"] or good["right+echo"])
+            if mode == "on" and hints is not None:
+                hints.update(s, locs["auto"])
     return run
+
+
+class _TrackHints:
+    """The service's track, run over the pass for the ``pipetrack`` detector: where it
+    predicts the pipe in each image is given to the detectors, as
+    :meth:`companion.follower.PipeFollower.on_frames` gives it. The track is updated with the
+    frame's ``auto`` localization (IMU on) and carried between frames with the vehicle's
+    recorded motion (the service takes it from the autopilot's velocity and the IMU's yaw)."""
+
+    def __init__(self, job: _Job, cams: list[str]) -> None:
+        from companion.tracking import PipeTracker
+
+        self.rig = job.recording.rig
+        self.sizes = {c: (job.recording.width_px, job.recording.height_px) for c in cams}
+        self.tracker = PipeTracker.from_config(job.tracking)
+        self._last: StereoSample | None = None
+
+    def expected(self, s: StereoSample, ft: _FrameTruth) -> dict[str, ExpectedEdges | None]:
+        """Carry the track to ``s`` and project it (nothing while there is no live track)."""
+        import math
+
+        import numpy as np
+
+        from companion.geometry.frames import R_level_body, R_world_level
+        from companion.tracking import TrackStatus, VehicleMotion
+        from companion.tracking.projection import expected_in_images
+
+        last = self._last
+        if last is not None and last.position_ned_m is not None and s.position_ned_m is not None:
+            moved = R_world_level(last.yaw_rad).T @ (s.position_ned_m - last.position_ned_m)
+            turn = math.remainder(s.yaw_rad - last.yaw_rad, 2.0 * math.pi)
+            self.tracker.predict(s.t_s, VehicleMotion(np.asarray(moved), turn))
+        else:
+            self.tracker.predict(s.t_s, VehicleMotion(np.zeros(3), 0.0))
+        self._last = s
+        line = self.tracker.line
+        live = (TrackStatus.TRACKING, TrackStatus.COASTING)
+        if line is None or self.tracker.status(s.t_s) not in live:
+            return {}
+        return expected_in_images(self.rig, line, R_level_body(*ft.roll_pitch_rad), self.sizes)
+
+    def update(self, s: StereoSample, loc: Localization | None) -> None:
+        if loc is not None:
+            self.tracker.update(s.t_s, loc.line, loc.covariance)
 
 
 def evaluate(
@@ -504,7 +554,7 @@ def evaluate(
             any(vis.values()), truth_px, shown, midlines, imu_rp,
         ))
     job = _Job(recording, tuple(frames), window_px, min_conf,
-               cfg.localization.min_plane_angle_deg)
+               cfg.localization.min_plane_angle_deg, cfg.tracking)
     n_workers = workers if workers is not None else min(len(DETECTORS), os.cpu_count() or 1)
     runs: dict[str, _DetectorRun] = {}
     if n_workers > 1 and "fork" in multiprocessing.get_all_start_methods():

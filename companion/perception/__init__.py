@@ -1,6 +1,6 @@
 """Pipe detection in camera images."""
 
-from companion.perception.base import Detection, Detector, EdgeLine
+from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
 from companion.perception.pipetrack import PipetrackDetector
 
-__all__ = ["Detection", "Detector", "EdgeLine", "PipetrackDetector"]
+__all__ = ["Detection", "Detector", "EdgeLine", "ExpectedEdges", "PipetrackDetector"]

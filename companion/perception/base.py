@@ -8,6 +8,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+#: Where a tracker predicts the pipe's two silhouette edges in an image: two (n, 2) arrays of
+#: raw pixels (u, v), each ordered along the pipe
+#: (:func:`companion.tracking.projection.expected_edges_px`).
+ExpectedEdges = tuple[NDArray[np.float64], NDArray[np.float64]]
+
 
 @dataclass(frozen=True, slots=True)
 class EdgeLine:
@@ -46,5 +51,11 @@ class Detector(ABC):
     """Finds the pipe in one image."""
 
     @abstractmethod
-    def detect(self, image: NDArray[np.uint8]) -> Detection | None:
-        """Detect the pipe in a BGR or grey ``image``; None when there is no pipe."""
+    def detect(
+        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+    ) -> Detection | None:
+        """Detect the pipe in a BGR or grey ``image``; None when there is no pipe.
+
+        :param expected: where a tracker predicts the pipe's two edges in this image (raw
+            pixels), or None; a detector that cannot use it ignores it (the seeds').
+        """

@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.geometry.camera import PinholeCamera
-from companion.perception.base import Detection, Detector, EdgeLine
+from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,15 @@ _HALF_WINDOW_NEAR_PX = 6
 #: motion is not known); the edge is then refined within :data:`_HALF_WINDOW_NEAR_PX` of the
 #: previous edge moved by it.
 _HALF_WINDOW_SEARCH_PX = 40
+#: Where the track predicts the pipe (:meth:`PipetrackDetector._expected`): each edge is
+#: searched this far either side of its predicted course (px; the track's prediction is
+#: good to a few pixels while it is updated), and needs a clear step on this share of its
+#: scan lines (the far end of a faint pipe fades: the fit and confidence checks decide).
+_HINT_HALF_WINDOW_PX = 10
+_HINT_MIN_VALID = 0.25
+#: ... and each fitted edge must run within this angle of its predicted course (the track's
+#: direction is good to a fraction of a degree; its projection to a pixel or two).
+_HINT_MIN_COS = math.cos(math.radians(4.0))
 _SEARCH_EVERY = 5
 #: ... and this far (px) when the edges' motion since the frame before is known and already
 #: applied: the motion changes by a few pixels per frame (roll accelerating at 29 deg/s^2,
@@ -212,6 +221,8 @@ class PipetrackDetector(Detector):
         self._since_full = 0
         # The last whole-image detection was weak (see :meth:`detect`): not followed.
         self._weak = False
+        # The channel mix of the last detection: where the track's prediction is searched.
+        self._weights: NDArray[np.float64] | None = None
         self._designs: dict[tuple[int, int], NDArray[np.float64]] = {}
         # The segmentation's whole-image work arrays, kept from frame to frame (see
         # :meth:`_buffer`).
@@ -223,8 +234,21 @@ class PipetrackDetector(Detector):
         self.step_px = step_px
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 
-    def detect(self, image: NDArray[np.uint8]) -> Detection | None:
+    def detect(
+        self,
+        image: NDArray[np.uint8],
+        *,
+        expected: ExpectedEdges | None = None,
+    ) -> Detection | None:
         """Find the pipe in a BGR (or grey) image; None when there is none.
+
+        :param expected: where the track predicts the pipe's two edges in this image ((n, 2)
+            raw pixels each, :func:`companion.tracking.projection.expected_edges_px`), or
+            None. When the detector finds nothing by itself, or only a weak detection
+            (confidence under 0.5), it also looks for the edges there (:meth:`_expected`),
+            held to the same fit and confidence checks, and keeps the more confident of the
+            two: a faint or border-cut pipe that one camera loses while the track (the
+            other camera, the echo) still has it.
 
         While the previous frame had a detection, its edges are refined in the new image
         first (a 10 Hz camera moves a few pixels per frame); the whole-image segmentation
@@ -237,6 +261,26 @@ class PipetrackDetector(Detector):
         bgr: NDArray[np.uint8] = (
             image if image.ndim == 3 else np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
         )
+        det = self._detect(bgr)
+        weak = det is None or det.confidence < _RESEGMENT_BELOW
+        if weak and expected is not None and self._weights is not None:
+            own = self._prior
+            hinted = self._expected(bgr, expected, self._weights)
+            if hinted is not None and (det is None or hinted.confidence > det.confidence):
+                det = hinted
+                # Without a segmentation's contrast behind it, the next frame is segmented
+                # afresh rather than followed from it (as after a weak segmentation).
+                self._weak = True
+                self._since_full = self.full_every
+            else:
+                self._prior = own
+        if det is not None and self._prior is not None:
+            self._weights = self._prior.weights
+        return det
+
+    def _detect(self, bgr: NDArray[np.uint8]) -> Detection | None:
+        """:meth:`detect` by the detector's own means: the frame-to-frame prior, else the
+        whole-image segmentation."""
         prior = self._prior
         if prior is not None and self._since_full < self.full_every:
             self._since_full += 1
@@ -291,6 +335,49 @@ class PipetrackDetector(Detector):
                 return det, False
             return None, False
         return None, self._one_edge_still(bgr, prior, lo if lo is not None else hi)
+
+    def _expected(
+        self, bgr: NDArray[np.uint8], expected: ExpectedEdges, weights: NDArray[np.float64]
+    ) -> Detection | None:
+        """The pipe where the track predicts its edges (``expected``, raw pixels): each edge
+        refined within :data:`_HINT_HALF_WINDOW_PX` of its predicted course on every scan
+        line, in the channel mix of the last detection (``weights``), then followed, fitted
+        and scored like a segmentation's (:meth:`_edges`). None when either edge shows a
+        clear step on fewer than :data:`_HINT_MIN_VALID` of its scan lines, or the checks
+        fail."""
+        a, b = (np.asarray(e, dtype=np.float64) for e in expected)
+        both = np.concatenate([a, b])
+        extent = both.max(axis=0) - both.min(axis=0)
+        vertical = bool(extent[1] >= extent[0])
+        scan, across = (1, 0) if vertical else (0, 1)
+        tracks = []
+        for e in (a, b):
+            order = np.argsort(e[:, scan], kind="stable")
+            r, p = e[order, scan], e[order, across]
+            rows = np.arange(math.ceil(float(r[0])), float(r[-1]) + 1e-9, float(self.step_px))
+            if len(rows) < 5:
+                return None
+            tracks.append((rows, np.interp(rows, r, p)))
+        (lo, lo_px), (hi, hi_px) = sorted(
+            zip(tracks, (a, b), strict=True), key=lambda t: float(np.median(t[0][1]))
+        )
+        prior = _Prior(vertical, weights, 0.0)
+        previous = self._prior
+        det = self._edges(
+            bgr, prior, lo, hi, min_valid=_HINT_MIN_VALID, half_window_px=_HINT_HALF_WINDOW_PX
+        )
+        if det is None:
+            return None
+        # Each edge must run the way the track says: a short stub by the border, refined near
+        # the prediction, can fit a line that crosses it (its direction off by 10 deg or more).
+        for edge, want in zip(det.edges, (lo_px, hi_px), strict=True):
+            got = np.subtract(edge.p1_px, edge.p0_px)
+            ref = want[-1] - want[0]
+            cos = abs(float(got @ ref)) / max(float(np.hypot(*got) * np.hypot(*ref)), 1e-12)
+            if cos < _HINT_MIN_COS:
+                self._prior = previous
+                return None
+        return det
 
     def reset(self) -> None:
         """Forget the previous frame (the next frame gets the whole-image segmentation)."""

@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.perception.base import Detection, Detector, EdgeLine
+from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
 
 __all__ = ["Seed000Detector", "midline", "ordered_edges", "segment_edge_line"]
 
@@ -103,7 +103,9 @@ class Seed000Detector(Detector):
         self.sample_step_px = sample_step_px
         self._disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (erosion_px, erosion_px))
 
-    def detect(self, image: NDArray[np.uint8]) -> Detection | None:
+    def detect(
+        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+    ) -> Detection | None:
         """Detect the pipe in a BGR or grey ``image``; None without two suitable lines."""
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         mode = cv2.THRESH_BINARY if self.pipe_polarity == "bright" else cv2.THRESH_BINARY_INV

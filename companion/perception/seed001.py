@@ -65,7 +65,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.perception.base import Detection, Detector, EdgeLine
+from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
 from companion.perception.seed000 import midline, ordered_edges, segment_edge_line
 
 __all__ = ["Seed001Detector"]
@@ -111,7 +111,9 @@ class Seed001Detector(Detector):
         self.max_line_gap_px = max_line_gap_px
         self.sample_step_px = sample_step_px
 
-    def detect(self, image: NDArray[np.uint8]) -> Detection | None:
+    def detect(
+        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+    ) -> Detection | None:
         """Detect the riser/pipe in a BGR or grey ``image``.
 
         None when Hough finds fewer than two segments (one segment cannot give two edges)

@@ -22,6 +22,7 @@ import enum
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -29,6 +30,9 @@ from numpy.typing import NDArray
 
 from companion.geometry.frames import rot_z
 from companion.geometry.lines import DegenerateGeometryError, PipeLine
+
+if TYPE_CHECKING:
+    from companion.config import TrackingConfig
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +109,17 @@ class PipeTracker:
         #: Measurements not (yet) in the track, newest last: (time s, line, covariance), the
         #: lines carried to the current level frame by :meth:`predict`.
         self._candidates: list[tuple[float, PipeLine, NDArray[np.float64]]] = []
+
+    @classmethod
+    def from_config(cls, tracking: TrackingConfig) -> PipeTracker:
+        """The tracker the service runs, from its ``[tracking]`` table."""
+        return cls(
+            gate_sigma=tracking.gate_sigma,
+            lost_after_s=tracking.lost_after_s,
+            process_noise_pos_m=tracking.process_noise_pos_m,
+            process_noise_angle_rad=math.radians(tracking.process_noise_angle_deg),
+            confirm_frames=tracking.confirm_frames,
+        )
 
     def status(self, now_s: float) -> TrackStatus:
         if not self._initialised or self._last_update_s is None:
