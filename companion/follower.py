@@ -12,6 +12,7 @@ import enum
 import logging
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,9 +32,9 @@ from companion.geometry.frames import R_level_body
 from companion.geometry.lines import DegenerateGeometryError, PipeLine
 from companion.geometry.rig import Rig
 from companion.localization import Localization, Localizer
-from companion.perception import Detection, ExpectedEdges, PipetrackDetector
+from companion.perception import Detection, Expectation, PipetrackDetector
 from companion.tracking import PipeTracker, TrackStatus, VehicleMotion
-from companion.tracking.projection import expected_in_images
+from companion.tracking.projection import confirmed, expectations
 from drivers.echosounder import RangeSample
 from guidance import MpcConfig, MpcReference, MpcResult, MpcWeights, PipeMpc, ReducedModel
 from guidance.standoff import RiserProfile, cone_range_m, cone_rays, depth_shift_for_range_m
@@ -488,6 +489,7 @@ class PipeFollower:
         for name, img in images.items():
             det = self.detectors[name].detect(img, expected=expected.get(name))
             detections[name] = det if det is not None and det.confidence >= min_conf else None
+        detections = confirmed(detections)
         range_m = self._fresh_range_m(t_capture_s)
         loc = self.localizer.localize(
             detections,
@@ -503,14 +505,14 @@ class PipeFollower:
 
     def _expected_edges(
         self, t_s: float, R_level_body: NDArray[np.float64], images: dict[str, NDArray[np.uint8]]
-    ) -> dict[str, ExpectedEdges | None]:
+    ) -> Mapping[str, Expectation]:
         """Where the track, carried to ``t_s``, puts the pipe's edges in each image (the
         detector searches there when it finds nothing by itself); none once it is lost."""
         line = self.tracker.line
         if line is None or self.tracker.status(t_s) not in _HINTING:
             return {}
         sizes = {n: (int(img.shape[1]), int(img.shape[0])) for n, img in images.items()}
-        return expected_in_images(self.rig, line, R_level_body, sizes)
+        return expectations(self.rig, line, R_level_body, sizes)
 
     def _predict_track(self, t_s: float) -> None:
         """Carry the track to ``t_s`` with the vehicle's motion since the last prediction."""

@@ -709,3 +709,24 @@ def test_without_a_learned_colour_the_expected_edges_are_not_searched():
     rows = np.arange(430.0, 480.0)
     expected = tuple(np.column_stack([u[430:], rows]) for u in (left_u, right_u))
     assert PipetrackDetector().detect(img, expected=expected) is None
+
+
+def test_expected_edges_given_as_a_function_are_computed_only_when_needed():
+    """The follower passes the projection as a function: a detector that finds the pipe by
+    itself, confidently, never calls it; one that finds nothing does, once."""
+    rng = np.random.default_rng(33)
+    calls = []
+    clear, (left_u, right_u) = _small_stub(rng, 0.0, 40.0)
+    floor, _ = _small_stub(rng, 480.0, 40.0)
+
+    def expected():
+        calls.append(1)
+        rows = np.arange(0.0, 480.0)
+        return tuple(np.column_stack([u, rows]) for u in (left_u, right_u))
+
+    det = PipetrackDetector()
+    assert det.detect(clear, expected=expected) is not None
+    assert det.detect(clear, expected=expected) is not None
+    assert calls == []
+    assert det.detect(floor, expected=expected) is None
+    assert calls == [1]

@@ -75,3 +75,16 @@ def test_no_edges_inside_the_pipe_or_behind_the_camera(rendered) -> None:
     assert expected_edges_px(cam, above, 0.1, level, 640, 480) is None
     with pytest.raises(ValueError, match="radius_m"):
         expected_edges_px(cam, above, 0.0, level, 640, 480)
+
+
+def test_a_detection_only_where_the_track_expected_it_needs_another_cameras_own() -> None:
+    from companion.perception.base import Detection, EdgeLine
+    from companion.tracking.projection import confirmed
+
+    line = EdgeLine(np.zeros((2, 2)), (0.0, 0.0), (0.0, 1.0))
+    own = Detection((line, line), line, 0.9)
+    hinted = Detection((line, line), line, 0.9, expected=True)
+    assert confirmed({"left": hinted, "right": own}) == {"left": hinted, "right": own}
+    assert confirmed({"left": hinted, "right": None}) == {"left": None, "right": None}
+    assert confirmed({"left": hinted, "right": hinted}) == {"left": None, "right": None}
+    assert confirmed({"left": None, "right": own}) == {"left": None, "right": own}

@@ -34,7 +34,7 @@ centre deviation plot and ``summary.json`` (the ``--json`` object; its keys are 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -65,7 +65,7 @@ if TYPE_CHECKING:  # numpy, OpenCV and the localizer load when an evaluation run
     from companion.evaluation.scenes import Recording, StereoSample
     from companion.geometry.camera import PinholeCamera
     from companion.localization import Localization, Localizer
-    from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
+    from companion.perception.base import Detection, Detector, EdgeLine, Expectation
 
 __all__ = [
     "CAMERAS",
@@ -359,6 +359,7 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
     """Detect, localize by every method (IMU on and off) and score one detector's frames."""
     from companion.localization import Localizer
     from companion.sim.lockstep import TP_ANGLE_DEG, TP_POSITION_M
+    from companion.tracking.projection import confirmed
 
     recording = job.recording
     rig = recording.rig
@@ -387,6 +388,10 @@ def _run_detector(job: _Job, name: str) -> _DetectorRun:
             if name == "pipetrack" and det is not None and det.confidence < job.min_confidence:
                 det = None  # as PipeFollower.on_frames filters them
             dets[c] = det
+        if hints is not None:
+            dets = confirmed(dets)  # as PipeFollower.on_frames keeps them
+        for c in cams:
+            det = dets[c]
             run.detected[c] += det is not None
             curves = [] if det is None else [_edge_curve(e, camera[c]) for e in det.edges]
             det_px = _edge_pixels(curves, w, h)
@@ -445,7 +450,7 @@ class _TrackHints:
         self.tracker = PipeTracker.from_config(job.tracking)
         self._last: StereoSample | None = None
 
-    def expected(self, s: StereoSample, ft: _FrameTruth) -> dict[str, ExpectedEdges | None]:
+    def expected(self, s: StereoSample, ft: _FrameTruth) -> Mapping[str, Expectation]:
         """Carry the track to ``s`` and project it (nothing while there is no live track)."""
         import math
 
@@ -453,7 +458,7 @@ class _TrackHints:
 
         from companion.geometry.frames import R_level_body, R_world_level
         from companion.tracking import TrackStatus, VehicleMotion
-        from companion.tracking.projection import expected_in_images
+        from companion.tracking.projection import expectations
 
         last = self._last
         if last is not None and last.position_ned_m is not None and s.position_ned_m is not None:
@@ -467,7 +472,7 @@ class _TrackHints:
         live = (TrackStatus.TRACKING, TrackStatus.COASTING)
         if line is None or self.tracker.status(s.t_s) not in live:
             return {}
-        return expected_in_images(self.rig, line, R_level_body(*ft.roll_pitch_rad), self.sizes)
+        return expectations(self.rig, line, R_level_body(*ft.roll_pitch_rad), self.sizes)
 
     def update(self, s: StereoSample, loc: Localization | None) -> None:
         if loc is not None:

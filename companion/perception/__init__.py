@@ -1,6 +1,6 @@
 """Pipe detection in camera images."""
 
-from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
+from companion.perception.base import Detection, Detector, EdgeLine, Expectation, ExpectedEdges
 from companion.perception.pipetrack import PipetrackDetector
 
-__all__ = ["Detection", "Detector", "EdgeLine", "ExpectedEdges", "PipetrackDetector"]
+__all__ = ["Detection", "Detector", "EdgeLine", "Expectation", "ExpectedEdges", "PipetrackDetector"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,9 @@ from numpy.typing import NDArray
 #: raw pixels (u, v), each ordered along the pipe
 #: (:func:`companion.tracking.projection.expected_edges_px`).
 ExpectedEdges = tuple[NDArray[np.float64], NDArray[np.float64]]
+#: The same, or a function that computes them when the detector asks (one that finds the pipe
+#: by itself never does, and the projection is not computed).
+Expectation = ExpectedEdges | Callable[[], ExpectedEdges | None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,11 +44,17 @@ class EdgeLine:
 
 @dataclass(frozen=True, slots=True)
 class Detection:
-    """The two silhouette edges of the pipe, its image centre line and a confidence in [0, 1]."""
+    """The two silhouette edges of the pipe, its image centre line and a confidence in [0, 1].
+
+    :param expected: found only where a tracker expected the pipe (the ``expected`` of
+        :meth:`Detector.detect`), not by the detector alone: such a detection confirms the
+        track only beside another camera's own (:func:`companion.tracking.projection.confirmed`).
+    """
 
     edges: tuple[EdgeLine, EdgeLine]
     centre: EdgeLine
     confidence: float
+    expected: bool = False
 
 
 class Detector(ABC):
@@ -52,7 +62,7 @@ class Detector(ABC):
 
     @abstractmethod
     def detect(
-        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+        self, image: NDArray[np.uint8], *, expected: Expectation | None = None
     ) -> Detection | None:
         """Detect the pipe in a BGR or grey ``image``; None when there is no pipe.
 

@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.geometry.camera import PinholeCamera
-from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
+from companion.perception.base import Detection, Detector, EdgeLine, Expectation, ExpectedEdges
 
 log = logging.getLogger(__name__)
 
@@ -238,17 +238,18 @@ class PipetrackDetector(Detector):
         self,
         image: NDArray[np.uint8],
         *,
-        expected: ExpectedEdges | None = None,
+        expected: Expectation | None = None,
     ) -> Detection | None:
         """Find the pipe in a BGR (or grey) image; None when there is none.
 
         :param expected: where the track predicts the pipe's two edges in this image ((n, 2)
-            raw pixels each, :func:`companion.tracking.projection.expected_edges_px`), or
-            None. When the detector finds nothing by itself, or only a weak detection
-            (confidence under 0.5), it also looks for the edges there (:meth:`_expected`),
-            held to the same fit and confidence checks, and keeps the more confident of the
-            two: a faint or border-cut pipe that one camera loses while the track (the
-            other camera, the echo) still has it.
+            raw pixels each, :func:`companion.tracking.projection.expected_edges_px`), or a
+            function returning them (or None) when asked, or None. When the detector finds
+            nothing by itself, or only a weak detection (confidence under 0.5), it also
+            looks for the edges there (:meth:`_expected`), held to the same fit and
+            confidence checks, and keeps the more confident of the two: a faint or
+            border-cut pipe that one camera loses while the track (the other camera, the
+            echo) still has it.
 
         While the previous frame had a detection, its edges are refined in the new image
         first (a 10 Hz camera moves a few pixels per frame); the whole-image segmentation
@@ -263,9 +264,12 @@ class PipetrackDetector(Detector):
         )
         det = self._detect(bgr)
         weak = det is None or det.confidence < _RESEGMENT_BELOW
+        hint = None
         if weak and expected is not None and self._weights is not None:
+            hint = expected() if callable(expected) else expected
+        if hint is not None and self._weights is not None:
             own = self._prior
-            hinted = self._expected(bgr, expected, self._weights)
+            hinted = self._expected(bgr, hint, self._weights)
             if hinted is not None and (det is None or hinted.confidence > det.confidence):
                 det = hinted
                 # Without a segmentation's contrast behind it, the next frame is segmented
@@ -377,7 +381,7 @@ class PipetrackDetector(Detector):
             if cos < _HINT_MIN_COS:
                 self._prior = previous
                 return None
-        return det
+        return dataclasses.replace(det, expected=True)
 
     def reset(self) -> None:
         """Forget the previous frame (the next frame gets the whole-image segmentation)."""

@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
+from companion.perception.base import Detection, Detector, EdgeLine, Expectation
 
 __all__ = ["Seed000Detector", "midline", "ordered_edges", "segment_edge_line"]
 
@@ -104,7 +104,7 @@ class Seed000Detector(Detector):
         self._disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (erosion_px, erosion_px))
 
     def detect(
-        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+        self, image: NDArray[np.uint8], *, expected: Expectation | None = None
     ) -> Detection | None:
         """Detect the pipe in a BGR or grey ``image``; None without two suitable lines."""
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)

@@ -65,7 +65,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.perception.base import Detection, Detector, EdgeLine, ExpectedEdges
+from companion.perception.base import Detection, Detector, EdgeLine, Expectation
 from companion.perception.seed000 import midline, ordered_edges, segment_edge_line
 
 __all__ = ["Seed001Detector"]
@@ -112,7 +112,7 @@ class Seed001Detector(Detector):
         self.sample_step_px = sample_step_px
 
     def detect(
-        self, image: NDArray[np.uint8], *, expected: ExpectedEdges | None = None
+        self, image: NDArray[np.uint8], *, expected: Expectation | None = None
     ) -> Detection | None:
         """Detect the riser/pipe in a BGR or grey ``image``.
 

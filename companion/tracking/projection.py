@@ -16,7 +16,7 @@ and the echo sounder keep the track (docs/perception.md).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,7 +25,7 @@ from companion.geometry.camera import MountedCamera
 from companion.geometry.frames import cross3
 from companion.geometry.lines import PipeLine
 from companion.geometry.rig import Rig
-from companion.perception.base import ExpectedEdges
+from companion.perception.base import Detection, ExpectedEdges
 
 Points = NDArray[np.float64]
 
@@ -103,6 +103,34 @@ def expected_edges_px(
     return a, b
 
 
+def expectations(
+    rig: Rig,
+    line_level: PipeLine,
+    R_level_body: NDArray[np.float64],
+    sizes_px: Mapping[str, tuple[int, int]],
+) -> dict[str, Callable[[], ExpectedEdges | None]]:
+    """For each camera of ``rig`` named in ``sizes_px`` ((width, height) of its image), a
+    function that gives :func:`expected_edges_px` with the rig's pipe radius: computed only
+    if the camera's detector asks (it does not when it finds the pipe by itself)."""
+
+    def project(name: str, width_px: int, height_px: int) -> Callable[[], ExpectedEdges | None]:
+        return lambda: expected_edges_px(
+            rig.cameras[name], line_level, rig.pipe_radius_m, R_level_body, width_px, height_px
+        )
+
+    return {n: project(n, w, h) for n, (w, h) in sizes_px.items() if n in rig.cameras}
+
+
+def confirmed(detections: Mapping[str, Detection | None]) -> dict[str, Detection | None]:
+    """``detections`` (by camera) without those found only where the track expected the pipe,
+    unless another camera found it by itself: the track's own prediction, confirmed by
+    nothing else, would otherwise keep a wrong track alive (it puts the search windows where
+    the track is, and whatever step lies there updates it)."""
+    if any(d is not None and not d.expected for d in detections.values()):
+        return dict(detections)
+    return {n: None for n in detections}
+
+
 def _fov_box(camera: MountedCamera, width_px: int, height_px: int) -> tuple[Points, Points]:
     """The undistorted normalized coordinates the image's border spans, widened by
     :data:`_FOV_MARGIN`: (low corner, high corner); computed once per camera and size."""
@@ -124,20 +152,3 @@ def _fov_box(camera: MountedCamera, width_px: int, height_px: int) -> tuple[Poin
     box = (lo - pad, hi + pad)
     _FOV_BOXES[key] = (camera.camera, box)
     return box
-
-
-def expected_in_images(
-    rig: Rig,
-    line_level: PipeLine,
-    R_level_body: NDArray[np.float64],
-    sizes_px: Mapping[str, tuple[int, int]],
-) -> dict[str, ExpectedEdges | None]:
-    """:func:`expected_edges_px` for each camera of ``rig`` named in ``sizes_px`` ((width,
-    height) of its image), with the rig's pipe radius."""
-    return {
-        name: expected_edges_px(
-            rig.cameras[name], line_level, rig.pipe_radius_m, R_level_body, w, h
-        )
-        for name, (w, h) in sizes_px.items()
-        if name in rig.cameras
-    }
