@@ -34,7 +34,7 @@ from companion.geometry.rig import Rig
 from companion.localization import Localization, Localizer
 from companion.perception import Detection, Expectation, PipetrackDetector
 from companion.tracking import PipeTracker, TrackStatus, VehicleMotion
-from companion.tracking.projection import confirmed, expectations
+from companion.tracking.projection import confirmed, track_expectations
 from drivers.echosounder import RangeSample
 from guidance import MpcConfig, MpcReference, MpcResult, MpcWeights, PipeMpc, ReducedModel
 from guidance.standoff import RiserProfile, cone_range_m, cone_rays, depth_shift_for_range_m
@@ -45,9 +45,6 @@ log = logging.getLogger(__name__)
 _RANGE_HISTORY = 30
 #: An echo sample further than this from a frame's capture time is not used with it, s.
 _RANGE_MAX_AGE_S = 0.5
-#: Track states whose prediction is given to the detectors as where to look (a lost track's
-#: is not: it has drifted for longer than ``[tracking] lost_after_s``).
-_HINTING = frozenset({TrackStatus.TRACKING, TrackStatus.COASTING})
 
 
 class Phase(enum.Enum):
@@ -508,11 +505,8 @@ class PipeFollower:
     ) -> Mapping[str, Expectation]:
         """Where the track, carried to ``t_s``, puts the pipe's edges in each image (the
         detector searches there when it finds nothing by itself); none once it is lost."""
-        line = self.tracker.line
-        if line is None or self.tracker.status(t_s) not in _HINTING:
-            return {}
         sizes = {n: (int(img.shape[1]), int(img.shape[0])) for n, img in images.items()}
-        return expectations(self.rig, line, R_level_body, sizes)
+        return track_expectations(self.tracker, t_s, self.rig, R_level_body, sizes)
 
     def _predict_track(self, t_s: float) -> None:
         """Carry the track to ``t_s`` with the vehicle's motion since the last prediction."""

@@ -457,8 +457,8 @@ class _TrackHints:
         import numpy as np
 
         from companion.geometry.frames import R_level_body, R_world_level
-        from companion.tracking import TrackStatus, VehicleMotion
-        from companion.tracking.projection import expectations
+        from companion.tracking import VehicleMotion
+        from companion.tracking.projection import track_expectations
 
         last = self._last
         if last is not None and last.position_ned_m is not None and s.position_ned_m is not None:
@@ -468,11 +468,8 @@ class _TrackHints:
         else:
             self.tracker.predict(s.t_s, VehicleMotion(np.zeros(3), 0.0))
         self._last = s
-        line = self.tracker.line
-        live = (TrackStatus.TRACKING, TrackStatus.COASTING)
-        if line is None or self.tracker.status(s.t_s) not in live:
-            return {}
-        return expectations(self.rig, line, R_level_body(*ft.roll_pitch_rad), self.sizes)
+        R = R_level_body(*ft.roll_pitch_rad)
+        return track_expectations(self.tracker, s.t_s, self.rig, R, self.sizes)
 
     def update(self, s: StereoSample, loc: Localization | None) -> None:
         if loc is not None:

@@ -26,6 +26,7 @@ from companion.geometry.frames import cross3
 from companion.geometry.lines import PipeLine
 from companion.geometry.rig import Rig
 from companion.perception.base import Detection, ExpectedEdges
+from companion.tracking.kalman import PipeTracker, TrackStatus
 
 Points = NDArray[np.float64]
 
@@ -119,6 +120,26 @@ def expectations(
         )
 
     return {n: project(n, w, h) for n, (w, h) in sizes_px.items() if n in rig.cameras}
+
+
+#: Track states whose prediction is given to the detectors as where to look (a lost track's
+#: is not: it has drifted for longer than ``[tracking] lost_after_s``).
+HINTING = frozenset({TrackStatus.TRACKING, TrackStatus.COASTING})
+
+
+def track_expectations(
+    tracker: PipeTracker,
+    t_s: float,
+    rig: Rig,
+    R_level_body: NDArray[np.float64],
+    sizes_px: Mapping[str, tuple[int, int]],
+) -> dict[str, Callable[[], ExpectedEdges | None]]:
+    """:func:`expectations` of ``tracker``'s line (already carried to ``t_s``), or none while
+    the track is not :data:`HINTING` at ``t_s``."""
+    line = tracker.line
+    if line is None or tracker.status(t_s) not in HINTING:
+        return {}
+    return expectations(rig, line, R_level_body, sizes_px)
 
 
 def confirmed(detections: Mapping[str, Detection | None]) -> dict[str, Detection | None]:
