@@ -263,13 +263,14 @@ class PipetrackDetector(Detector):
             image if image.ndim == 3 else np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
         )
         det = self._detect(bgr)
+        weights = self._weights
         weak = det is None or det.confidence < _RESEGMENT_BELOW
         hint = None
-        if weak and expected is not None and self._weights is not None:
+        if weak and expected is not None and weights is not None:
             hint = expected() if callable(expected) else expected
-        if hint is not None and self._weights is not None:
+        if hint is not None and weights is not None:
             own = self._prior
-            hinted = self._expected(bgr, hint, self._weights)
+            hinted = self._expected(bgr, hint, weights)
             if hinted is not None and (det is None or hinted.confidence > det.confidence):
                 det = hinted
                 # Without a segmentation's contrast behind it, the next frame is segmented
@@ -277,7 +278,7 @@ class PipetrackDetector(Detector):
                 self._weak = True
                 self._since_full = self.full_every
             else:
-                self._prior = own
+                self._prior = own  # what this frame's own detection left
         if det is not None and self._prior is not None:
             self._weights = self._prior.weights
         return det
@@ -346,7 +347,8 @@ class PipetrackDetector(Detector):
         """The pipe where the track predicts its edges (``expected``, raw pixels): each edge
         refined within :data:`_HINT_HALF_WINDOW_PX` of its predicted course on every scan
         line, in the channel mix of the last detection (``weights``), then followed, fitted
-        and scored like a segmentation's (:meth:`_edges`). None when either edge shows a
+        and scored like a segmentation's (:meth:`_edges`, which also sets the prior: the
+        caller restores it when it does not keep the result). None when either edge shows a
         clear step on fewer than :data:`_HINT_MIN_VALID` of its scan lines, or the checks
         fail."""
         a, b = (np.asarray(e, dtype=np.float64) for e in expected)
@@ -359,14 +361,11 @@ class PipetrackDetector(Detector):
             order = np.argsort(e[:, scan], kind="stable")
             r, p = e[order, scan], e[order, across]
             rows = np.arange(math.ceil(float(r[0])), float(r[-1]) + 1e-9, float(self.step_px))
-            if len(rows) < 5:
-                return None
             tracks.append((rows, np.interp(rows, r, p)))
         (lo, lo_px), (hi, hi_px) = sorted(
             zip(tracks, (a, b), strict=True), key=lambda t: float(np.median(t[0][1]))
         )
         prior = _Prior(vertical, weights, 0.0)
-        previous = self._prior
         det = self._edges(
             bgr, prior, lo, hi, min_valid=_HINT_MIN_VALID, half_window_px=_HINT_HALF_WINDOW_PX
         )
@@ -379,7 +378,6 @@ class PipetrackDetector(Detector):
             ref = want[-1] - want[0]
             cos = abs(float(got @ ref)) / max(float(np.hypot(*got) * np.hypot(*ref)), 1e-12)
             if cos < _HINT_MIN_COS:
-                self._prior = previous
                 return None
         return dataclasses.replace(det, expected=True)
 

@@ -9,8 +9,8 @@ camera's lens model (distortion included), is where the detector should find the
 
 The follower projects its predicted track into every camera before detection, and the
 detector searches there when its own frame-to-frame prior and its whole-image segmentation
-find nothing: a faint pipe that one camera loses in turbid water while the other camera
-and the echo sounder keep the track (docs/perception.md).
+find nothing, or only a weak detection: a faint pipe that one camera loses in turbid water
+while the other camera and the echo sounder keep the track (docs/perception.md).
 """
 
 from __future__ import annotations
